@@ -1,0 +1,4 @@
+#![no_std]
+#![forbid(unsafe_code)]
+pub mod placedb;
+pub mod submap;
