@@ -1,1 +1,10 @@
+//! # bpt-convert: the host side of bpt
+//!
+//! Converts trained PCT/BPT checkpoints (safetensors) into model blobs and
+//! runs them: `convert`, `describe`, and the float references the tests
+//! compare the runtime against.
+pub mod blobfile;
+pub mod checkpoint;
 pub mod cloud;
+pub mod convert;
+pub mod reference;
