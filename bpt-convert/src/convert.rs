@@ -94,12 +94,21 @@ fn read_bn(ck: &Checkpoint, prefix: &str, c: usize) -> Result<(Vec<f64>, Vec<f64
     if let Some(i) = v.iter().position(|&x| x < 0.0) {
         bail!("tensor `{prefix}.running_var` is negative at index {i}");
     }
-    let s: Vec<f64> = (0..c).map(|i| g[i] as f64 / (v[i] as f64 + 1e-5).sqrt()).collect();
+    let s: Vec<f64> = (0..c)
+        .map(|i| g[i] as f64 / (v[i] as f64 + 1e-5).sqrt())
+        .collect();
     let t: Vec<f64> = (0..c).map(|i| b[i] as f64 - s[i] * m[i] as f64).collect();
     Ok((s, t))
 }
 
-fn read_linear(ck: &Checkpoint, weight: &str, bias: Option<&str>, bn: Option<&str>, c_in: usize, c_out: usize) -> Result<Linear> {
+fn read_linear(
+    ck: &Checkpoint,
+    weight: &str,
+    bias: Option<&str>,
+    bn: Option<&str>,
+    c_in: usize,
+    c_out: usize,
+) -> Result<Linear> {
     let w = ck.get(weight, &[c_out, c_in])?.to_vec();
     let bias = match bias {
         Some(b) => Some(ck.get(b, &[c_out])?.to_vec()),
@@ -109,10 +118,23 @@ fn read_linear(ck: &Checkpoint, weight: &str, bias: Option<&str>, bn: Option<&st
         Some(p) => Some(read_bn(ck, p, c_out)?),
         None => None,
     };
-    Ok(Linear { w, c_in, c_out, bias, bn })
+    Ok(Linear {
+        w,
+        c_in,
+        c_out,
+        bias,
+        bn,
+    })
 }
 
-fn record(kind: LayerKind, block: u8, encoding: Encoding, binarizer: Binarizer, c_in: usize, c_out: usize) -> LayerRecord {
+fn record(
+    kind: LayerKind,
+    block: u8,
+    encoding: Encoding,
+    binarizer: Binarizer,
+    c_in: usize,
+    c_out: usize,
+) -> LayerRecord {
     LayerRecord {
         kind: kind as u8,
         block,
@@ -137,11 +159,18 @@ fn real_layer(kind: LayerKind, block: u8, l: &Linear, dtype: RealDtype) -> Layer
     let encoding = format::real_encoding(dtype);
     let (weight, scale) = match dtype {
         RealDtype::F32 => (f32_bytes(&wt), Vec::new()),
-        RealDtype::F16 => (wt.iter().flat_map(|&x| half::f16::from_f32(x).to_le_bytes()).collect(), Vec::new()),
+        RealDtype::F16 => (
+            wt.iter()
+                .flat_map(|&x| half::f16::from_f32(x).to_le_bytes())
+                .collect(),
+            Vec::new(),
+        ),
         RealDtype::I8 => {
             let mut scale = vec![0f32; l.c_out];
             for (o, sc) in scale.iter_mut().enumerate() {
-                let m = (0..l.c_in).map(|i| wt[i * l.c_out + o].abs()).fold(0f32, f32::max);
+                let m = (0..l.c_in)
+                    .map(|i| wt[i * l.c_out + o].abs())
+                    .fold(0f32, f32::max);
                 *sc = if m > 0.0 { m / 127.0 } else { 1.0 };
             }
             let q: Vec<u8> = wt
@@ -152,7 +181,12 @@ fn real_layer(kind: LayerKind, block: u8, l: &Linear, dtype: RealDtype) -> Layer
             (q, f32_bytes(&scale))
         }
     };
-    LayerData { record: record(kind, block, encoding, Binarizer::None, l.c_in, l.c_out), weight, scale, shift: f32_bytes(&bias) }
+    LayerData {
+        record: record(kind, block, encoding, Binarizer::None, l.c_in, l.c_out),
+        weight,
+        scale,
+        shift: f32_bytes(&bias),
+    }
 }
 
 fn binary_layer(kind: LayerKind, block: u8, l: &Linear, threshold: f32) -> LayerData {
@@ -172,9 +206,18 @@ fn binary_layer(kind: LayerKind, block: u8, l: &Linear, threshold: f32) -> Layer
     let binarizer = format::binarizer_of(kind);
     let mut rec = record(kind, block, Encoding::Binary, binarizer, l.c_in, l.c_out);
     rec.alpha = alpha;
-    rec.threshold = if binarizer == Binarizer::Step { threshold } else { 0.0 };
+    rec.threshold = if binarizer == Binarizer::Step {
+        threshold
+    } else {
+        0.0
+    };
     let f = |v: &[f64]| f32_bytes(&v.iter().map(|&x| x as f32).collect::<Vec<_>>());
-    LayerData { record: rec, weight: words.iter().flat_map(|w| w.to_le_bytes()).collect(), scale: f(&s), shift: f(&t) }
+    LayerData {
+        record: rec,
+        weight: words.iter().flat_map(|w| w.to_le_bytes()).collect(),
+        scale: f(&s),
+        shift: f(&t),
+    }
 }
 
 fn dim(ck: &Checkpoint, name: &str, axis: usize) -> Result<usize> {
@@ -202,7 +245,10 @@ pub fn convert(ck: &Checkpoint, opts: &Options) -> Result<Converted> {
     let c2 = dim(ck, "gather_local_1.conv1.weight", 0)?;
     let c_fuse = dim(ck, "conv_fuse.0.weight", 0)?;
     let mut n_sa = 0;
-    while ck.has(&format!("pt_last.sa{}.v_conv.weight", n_sa + 1)) || ck.has(&format!("pt_last.sa{}.q_conv.weight", n_sa + 1)) || ck.has(&format!("pt_last.sa{}.k_conv.weight", n_sa + 1)) {
+    while ck.has(&format!("pt_last.sa{}.v_conv.weight", n_sa + 1))
+        || ck.has(&format!("pt_last.sa{}.q_conv.weight", n_sa + 1))
+        || ck.has(&format!("pt_last.sa{}.k_conv.weight", n_sa + 1))
+    {
         n_sa += 1;
     }
     if n_sa == 0 {
@@ -218,10 +264,18 @@ pub fn convert(ck: &Checkpoint, opts: &Options) -> Result<Converted> {
     };
     let c_qk = dim(ck, &qk_name(1), 0)?;
     let has_head = ck.has("head.weight") || ck.has("head.bias");
-    let d_out = if has_head { dim(ck, "head.weight", 0)? } else { c_fuse };
+    let d_out = if has_head {
+        dim(ck, "head.weight", 0)?
+    } else {
+        c_fuse
+    };
     let config = ModelConfig {
         precision: opts.precision,
-        real_dtype: if opts.precision == Precision::Fp { RealDtype::F32 } else { opts.real_dtype },
+        real_dtype: if opts.precision == Precision::Fp {
+            RealDtype::F32
+        } else {
+            opts.real_dtype
+        },
         c_emb: c_emb as u32,
         s1_points: opts.s1_points,
         s1_k: opts.s1_k,
@@ -246,19 +300,70 @@ pub fn convert(ck: &Checkpoint, opts: &Options) -> Result<Converted> {
     let thr = opts.act_threshold;
     let mut layers = Vec::new();
     let real = |kind, l: &Linear| real_layer(kind, 0, l, rd);
-    layers.push(real(LayerKind::Embed1, &read_linear(ck, "conv1.weight", None, Some("bn1"), 3, c_emb)?));
-    layers.push(real(LayerKind::Embed2, &read_linear(ck, "conv2.weight", None, Some("bn2"), c_emb, c_emb)?));
-    for (g, (ci, co), ka, kb) in [(0, (c_emb, c1), LayerKind::Local0A, LayerKind::Local0B), (1, (c1, c2), LayerKind::Local1A, LayerKind::Local1B)] {
+    layers.push(real(
+        LayerKind::Embed1,
+        &read_linear(ck, "conv1.weight", None, Some("bn1"), 3, c_emb)?,
+    ));
+    layers.push(real(
+        LayerKind::Embed2,
+        &read_linear(ck, "conv2.weight", None, Some("bn2"), c_emb, c_emb)?,
+    ));
+    for (g, (ci, co), ka, kb) in [
+        (0, (c_emb, c1), LayerKind::Local0A, LayerKind::Local0B),
+        (1, (c1, c2), LayerKind::Local1A, LayerKind::Local1B),
+    ] {
         let p = format!("gather_local_{g}");
-        layers.push(real(ka, &read_linear(ck, &format!("{p}.conv1.weight"), None, Some(&format!("{p}.bn1")), 2 * ci, co)?));
-        layers.push(real(kb, &read_linear(ck, &format!("{p}.conv2.weight"), None, Some(&format!("{p}.bn2")), co, co)?));
+        layers.push(real(
+            ka,
+            &read_linear(
+                ck,
+                &format!("{p}.conv1.weight"),
+                None,
+                Some(&format!("{p}.bn1")),
+                2 * ci,
+                co,
+            )?,
+        ));
+        layers.push(real(
+            kb,
+            &read_linear(
+                ck,
+                &format!("{p}.conv2.weight"),
+                None,
+                Some(&format!("{p}.bn2")),
+                co,
+                co,
+            )?,
+        ));
     }
     let tf = |kind: LayerKind, block: u8, l: &Linear| match opts.precision {
         Precision::Binary => binary_layer(kind, block, l, thr),
         Precision::Fp => real_layer(kind, block, l, RealDtype::F32),
     };
-    layers.push(tf(LayerKind::Pt1, 0, &read_linear(ck, "pt_last.conv1.weight", None, Some("pt_last.bn1"), c2, c2)?));
-    layers.push(tf(LayerKind::Pt2, 0, &read_linear(ck, "pt_last.conv2.weight", None, Some("pt_last.bn2"), c2, c2)?));
+    layers.push(tf(
+        LayerKind::Pt1,
+        0,
+        &read_linear(
+            ck,
+            "pt_last.conv1.weight",
+            None,
+            Some("pt_last.bn1"),
+            c2,
+            c2,
+        )?,
+    ));
+    layers.push(tf(
+        LayerKind::Pt2,
+        0,
+        &read_linear(
+            ck,
+            "pt_last.conv2.weight",
+            None,
+            Some("pt_last.bn2"),
+            c2,
+            c2,
+        )?,
+    ));
     for i in 1..=n_sa {
         let p = format!("pt_last.sa{i}");
         let (q, k) = (format!("{p}.q_conv.weight"), format!("{p}.k_conv.weight"));
@@ -270,26 +375,67 @@ pub fn convert(ck: &Checkpoint, opts: &Options) -> Result<Converted> {
             }
         }
         let block = (i - 1) as u8;
-        layers.push(tf(LayerKind::SaQ, block, &read_linear(ck, &qk_name(i), None, None, c2, c_qk)?));
-        layers.push(tf(LayerKind::SaV, block, &read_linear(ck, &format!("{p}.v_conv.weight"), Some(&format!("{p}.v_conv.bias")), None, c2, c2)?));
+        layers.push(tf(
+            LayerKind::SaQ,
+            block,
+            &read_linear(ck, &qk_name(i), None, None, c2, c_qk)?,
+        ));
+        layers.push(tf(
+            LayerKind::SaV,
+            block,
+            &read_linear(
+                ck,
+                &format!("{p}.v_conv.weight"),
+                Some(&format!("{p}.v_conv.bias")),
+                None,
+                c2,
+                c2,
+            )?,
+        ));
         layers.push(tf(
             LayerKind::SaT,
             block,
-            &read_linear(ck, &format!("{p}.trans_conv.weight"), Some(&format!("{p}.trans_conv.bias")), Some(&format!("{p}.after_norm")), c2, c2)?,
+            &read_linear(
+                ck,
+                &format!("{p}.trans_conv.weight"),
+                Some(&format!("{p}.trans_conv.bias")),
+                Some(&format!("{p}.after_norm")),
+                c2,
+                c2,
+            )?,
         ));
     }
-    layers.push(tf(LayerKind::Fuse, 0, &read_linear(ck, "conv_fuse.0.weight", None, Some("conv_fuse.1"), config.z_channels(), c_fuse)?));
+    layers.push(tf(
+        LayerKind::Fuse,
+        0,
+        &read_linear(
+            ck,
+            "conv_fuse.0.weight",
+            None,
+            Some("conv_fuse.1"),
+            config.z_channels(),
+            c_fuse,
+        )?,
+    ));
     if has_head {
-        layers.push(real(LayerKind::Head, &read_linear(ck, "head.weight", Some("head.bias"), None, c_fuse, d_out)?));
+        layers.push(real(
+            LayerKind::Head,
+            &read_linear(ck, "head.weight", Some("head.bias"), None, c_fuse, d_out)?,
+        ));
     }
     let blob = write_blob(&config, &mut layers)?;
-    Ok(Converted { blob, config, unused: ck.unused() })
+    Ok(Converted {
+        blob,
+        config,
+        unused: ck.unused(),
+    })
 }
 
 /// Lays out and serialises a blob (see `docs/FORMAT.md`).
 pub fn write_blob(config: &ModelConfig, layers: &mut [LayerData]) -> Result<Vec<u8>> {
     let mut cfg_buf = [0u8; format::MAX_CONFIG_LEN];
-    let cfg_bytes = postcard::to_slice(config, &mut cfg_buf).map_err(|e| anyhow::anyhow!("encoding the configuration: {e}"))?;
+    let cfg_bytes = postcard::to_slice(config, &mut cfg_buf)
+        .map_err(|e| anyhow::anyhow!("encoding the configuration: {e}"))?;
     let table_off = format::align_up(format::HEADER_LEN + cfg_bytes.len());
     let data_off = format::align_up(table_off + layers.len() * format::RECORD_LEN);
     let mut data = Vec::new();

@@ -12,7 +12,11 @@ use clap::{Parser, Subcommand, ValueEnum};
 use std::path::{Path, PathBuf};
 
 #[derive(Parser)]
-#[command(name = "bpt-convert", version, about = "Binary Point Cloud Transformer: convert checkpoints, compute place descriptors")]
+#[command(
+    name = "bpt-convert",
+    version,
+    about = "Binary Point Cloud Transformer: convert checkpoints, compute place descriptors"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -102,7 +106,18 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
-        Cmd::Convert { input, output, precision, real_weights, s1_points, s1_k, s2_points, s2_k, fuse_slope, act_threshold } => {
+        Cmd::Convert {
+            input,
+            output,
+            precision,
+            real_weights,
+            s1_points,
+            s1_k,
+            s2_points,
+            s2_k,
+            fuse_slope,
+            act_threshold,
+        } => {
             let opts = Options {
                 precision: match precision {
                     PrecisionArg::Binary => Precision::Binary,
@@ -122,18 +137,30 @@ fn run(cli: Cli) -> Result<()> {
             };
             cmd_convert(&input, &output, &opts)
         }
-        Cmd::Describe { model, clouds, json, reference, kitti } => cmd_describe(&model, &clouds, json, reference, kitti),
+        Cmd::Describe {
+            model,
+            clouds,
+            json,
+            reference,
+            kitti,
+        } => cmd_describe(&model, &clouds, json, reference, kitti),
     }
 }
 
 fn cmd_convert(input: &Path, output: &Path, opts: &Options) -> Result<()> {
     let ck = Checkpoint::load(input)?;
-    let out = convert::convert(&ck, opts).with_context(|| format!("converting {}", input.display()))?;
+    let out =
+        convert::convert(&ck, opts).with_context(|| format!("converting {}", input.display()))?;
     if !out.unused.is_empty() {
-        eprintln!("warning: {} tensor(s) not used by the model: {}", out.unused.len(), out.unused.join(", "));
+        eprintln!(
+            "warning: {} tensor(s) not used by the model: {}",
+            out.unused.len(),
+            out.unused.join(", ")
+        );
     }
     // Check what we wrote loads, before it replaces anything.
-    Model::from_bytes(AlignedBytes::new(&out.blob).bytes()).map_err(|e| anyhow::anyhow!("internal error: written blob does not load: {e}"))?;
+    Model::from_bytes(AlignedBytes::new(&out.blob).bytes())
+        .map_err(|e| anyhow::anyhow!("internal error: written blob does not load: {e}"))?;
     write_atomic(output, &out.blob)?;
     let c = &out.config;
     eprintln!(
@@ -155,8 +182,14 @@ fn cmd_convert(input: &Path, output: &Path, opts: &Options) -> Result<()> {
 
 /// Reads a cloud with the CLI's format rules.
 fn read_cloud(path: &Path, kitti: bool) -> Result<Vec<[f32; 3]>> {
-    let is_bin = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("bin"));
-    let format = if kitti && is_bin { CloudFormat::KittiBin } else { CloudFormat::Auto };
+    let is_bin = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("bin"));
+    let format = if kitti && is_bin {
+        CloudFormat::KittiBin
+    } else {
+        CloudFormat::Auto
+    };
     cloud::read_cloud(path, format).with_context(|| format!("reading cloud {}", path.display()))
 }
 
@@ -166,7 +199,13 @@ fn load_model(path: &Path) -> Result<AlignedBytes> {
     Ok(bytes)
 }
 
-fn cmd_describe(model_path: &Path, clouds: &[PathBuf], json: bool, use_reference: bool, kitti: bool) -> Result<()> {
+fn cmd_describe(
+    model_path: &Path,
+    clouds: &[PathBuf],
+    json: bool,
+    use_reference: bool,
+    kitti: bool,
+) -> Result<()> {
     let bytes = load_model(model_path)?;
     let model = Model::from_bytes(bytes.bytes()).map_err(|e| anyhow::anyhow!("{e}"))?;
     let mut arena = Vec::new();
@@ -177,7 +216,11 @@ fn cmd_describe(model_path: &Path, clouds: &[PathBuf], json: bool, use_reference
             // The reference has no arena; run the runtime's input checks first.
             let need = model.config().s1_points as usize;
             if points.len() < need {
-                bail!("{}: cloud has {} points, the model needs at least {need}", path.display(), points.len());
+                bail!(
+                    "{}: cloud has {} points, the model needs at least {need}",
+                    path.display(),
+                    points.len()
+                );
             }
             desc = reference::describe(model.blob(), &points);
         } else {
@@ -185,10 +228,15 @@ fn cmd_describe(model_path: &Path, clouds: &[PathBuf], json: bool, use_reference
             if arena.len() < need {
                 arena.resize(need, 0);
             }
-            model.describe(&points, &mut arena, &mut desc).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            model
+                .describe(&points, &mut arena, &mut desc)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         }
         if json {
-            println!("{}", serde_json::json!({ "cloud": path.to_string_lossy(), "descriptor": desc }));
+            println!(
+                "{}",
+                serde_json::json!({ "cloud": path.to_string_lossy(), "descriptor": desc })
+            );
         } else {
             let vals: Vec<String> = desc.iter().map(|v| format!("{v:.6}")).collect();
             println!("{}: {}", path.display(), vals.join(" "));

@@ -6,7 +6,7 @@
 //! (every binarized value an f32 `+-1.0` or `0.0/1.0`, every product a float
 //! multiply-add); with an fp blob, full precision.
 
-use bpt_core::format::{f16_to_f32, BinaryLayer, Binarizer, RealLayer, RealWeights, Transformer};
+use bpt_core::format::{f16_to_f32, Binarizer, BinaryLayer, RealLayer, RealWeights, Transformer};
 use bpt_core::Blob;
 
 /// Weight `(i, o)` of a real layer, widened to f32.
@@ -74,8 +74,23 @@ fn wbit(l: &BinaryLayer<'_>, o: usize, i: usize) -> f32 {
 pub fn binary_dots(l: &BinaryLayer<'_>, x: &[Vec<f32>]) -> Vec<Vec<f32>> {
     x.iter()
         .map(|r| {
-            let xb: Vec<f32> = r.iter().map(|&v| if l.binarizer == Binarizer::Sign { sign(v) } else { step(v, l.threshold) }).collect();
-            (0..l.c_out).map(|o| xb.iter().enumerate().fold(0.0f32, |acc, (i, &b)| acc + b * wbit(l, o, i))).collect()
+            let xb: Vec<f32> = r
+                .iter()
+                .map(|&v| {
+                    if l.binarizer == Binarizer::Sign {
+                        sign(v)
+                    } else {
+                        step(v, l.threshold)
+                    }
+                })
+                .collect();
+            (0..l.c_out)
+                .map(|o| {
+                    xb.iter()
+                        .enumerate()
+                        .fold(0.0f32, |acc, (i, &b)| acc + b * wbit(l, o, i))
+                })
+                .collect()
         })
         .collect()
 }
@@ -85,7 +100,12 @@ fn binary(l: &BinaryLayer<'_>, x: &[Vec<f32>]) -> Vec<Vec<f32>> {
     let beta = mean_abs(x);
     binary_dots(l, x)
         .into_iter()
-        .map(|r| r.iter().enumerate().map(|(o, &d)| l.scale[o] * (l.alpha * beta * d) + l.shift[o]).collect())
+        .map(|r| {
+            r.iter()
+                .enumerate()
+                .map(|(o, &d)| l.scale[o] * (l.alpha * beta * d) + l.shift[o])
+                .collect()
+        })
         .collect()
 }
 
@@ -122,7 +142,13 @@ pub fn knn(p: &[[f32; 3]], c: &[f32; 3], k: usize) -> Vec<usize> {
 }
 
 /// One grouping stage: returns the centroid coordinates and their features.
-fn group(layers: &[RealLayer<'_>; 2], xyz: &[[f32; 3]], feat: &[Vec<f32>], m: usize, k: usize) -> (Vec<[f32; 3]>, Vec<Vec<f32>>) {
+fn group(
+    layers: &[RealLayer<'_>; 2],
+    xyz: &[[f32; 3]],
+    feat: &[Vec<f32>],
+    m: usize,
+    k: usize,
+) -> (Vec<[f32; 3]>, Vec<Vec<f32>>) {
     let cent = fps(xyz, m);
     let mut out_xyz = Vec::new();
     let mut out = Vec::new();
@@ -130,13 +156,22 @@ fn group(layers: &[RealLayer<'_>; 2], xyz: &[[f32; 3]], feat: &[Vec<f32>], m: us
         let nb = knn(xyz, &xyz[c], k);
         let v: Vec<Vec<f32>> = nb
             .iter()
-            .map(|&j| feat[j].iter().zip(&feat[c]).map(|(a, b)| a - b).chain(feat[c].iter().copied()).collect())
+            .map(|&j| {
+                feat[j]
+                    .iter()
+                    .zip(&feat[c])
+                    .map(|(a, b)| a - b)
+                    .chain(feat[c].iter().copied())
+                    .collect()
+            })
             .collect();
         let mut h = real(&layers[0], &v);
         relu(&mut h);
         let mut h = real(&layers[1], &h);
         relu(&mut h);
-        let pooled = (0..layers[1].c_out).map(|o| h.iter().map(|r| r[o]).fold(f32::NEG_INFINITY, f32::max)).collect();
+        let pooled = (0..layers[1].c_out)
+            .map(|o| h.iter().map(|r| r[o]).fold(f32::NEG_INFINITY, f32::max))
+            .collect();
         out_xyz.push(xyz[c]);
         out.push(pooled);
     }
@@ -154,8 +189,17 @@ fn softmax_rows(e: &mut [Vec<f32>]) {
 
 fn column_normalise(s: &[Vec<f32>]) -> Vec<Vec<f32>> {
     let n = s.len();
-    let col: Vec<f32> = (0..n).map(|j| s.iter().map(|r| r[j]).sum::<f32>()).collect();
-    s.iter().map(|r| r.iter().enumerate().map(|(j, &v)| v / (1e-9 + col[j])).collect()).collect()
+    let col: Vec<f32> = (0..n)
+        .map(|j| s.iter().map(|r| r[j]).sum::<f32>())
+        .collect();
+    s.iter()
+        .map(|r| {
+            r.iter()
+                .enumerate()
+                .map(|(j, &v)| v / (1e-9 + col[j]))
+                .collect()
+        })
+        .collect()
 }
 
 fn transpose(x: &[Vec<f32>]) -> Vec<Vec<f32>> {
@@ -171,8 +215,20 @@ pub fn describe(blob: &Blob<'_>, points: &[[f32; 3]]) -> Vec<f32> {
     relu(&mut e);
     let mut f = real(&blob.embed[1], &e);
     relu(&mut f);
-    let (xyz1, g1) = group(&blob.local[0], points, &f, cfg.s1_points as usize, cfg.s1_k as usize);
-    let (_, f1) = group(&blob.local[1], &xyz1, &g1, cfg.s2_points as usize, cfg.s2_k as usize);
+    let (xyz1, g1) = group(
+        &blob.local[0],
+        points,
+        &f,
+        cfg.s1_points as usize,
+        cfg.s1_k as usize,
+    );
+    let (_, f1) = group(
+        &blob.local[1],
+        &xyz1,
+        &g1,
+        cfg.s2_points as usize,
+        cfg.s2_k as usize,
+    );
     let n = f1.len();
     let act = cfg.act_threshold;
     let (mut z_parts, fused) = match &blob.transformer {
@@ -186,21 +242,48 @@ pub fn describe(blob: &Blob<'_>, points: &[[f32; 3]]) -> Vec<f32> {
                 let q = binary(&sa.q, &x);
                 let v = binary(&sa.v, &x);
                 let beta_q = mean_abs(&q);
-                let qs: Vec<Vec<f32>> = q.iter().map(|r| r.iter().map(|&v| sign(v)).collect()).collect();
+                let qs: Vec<Vec<f32>> = q
+                    .iter()
+                    .map(|r| r.iter().map(|&v| sign(v)).collect())
+                    .collect();
                 let mut energy: Vec<Vec<f32>> = (0..n)
-                    .map(|i| (0..n).map(|j| beta_q * beta_q * qs[i].iter().zip(&qs[j]).fold(0.0f32, |a, (x, y)| a + x * y)).collect())
+                    .map(|i| {
+                        (0..n)
+                            .map(|j| {
+                                beta_q
+                                    * beta_q
+                                    * qs[i].iter().zip(&qs[j]).fold(0.0f32, |a, (x, y)| a + x * y)
+                            })
+                            .collect()
+                    })
                     .collect();
                 softmax_rows(&mut energy);
                 let a = column_normalise(&energy);
                 let beta_a = mean_abs(&a);
                 let beta_v = mean_abs(&v);
-                let ab: Vec<Vec<f32>> = a.iter().map(|r| r.iter().map(|&v| beta_a * step(v, act)).collect()).collect();
-                let vb: Vec<Vec<f32>> = v.iter().map(|r| r.iter().map(|&x| beta_v * sign(x)).collect()).collect();
+                let ab: Vec<Vec<f32>> = a
+                    .iter()
+                    .map(|r| r.iter().map(|&v| beta_a * step(v, act)).collect())
+                    .collect();
+                let vb: Vec<Vec<f32>> = v
+                    .iter()
+                    .map(|r| r.iter().map(|&x| beta_v * sign(x)).collect())
+                    .collect();
                 let vbt = transpose(&vb);
                 let abt = transpose(&ab);
                 // R[j][c] = sum_i V_b[i][c] A_b[i][j]
                 let d: Vec<Vec<f32>> = (0..n)
-                    .map(|j| (0..x[0].len()).map(|c| x[j][c] - vbt[c].iter().zip(&abt[j]).fold(0.0f32, |acc, (p, q)| acc + p * q)).collect())
+                    .map(|j| {
+                        (0..x[0].len())
+                            .map(|c| {
+                                x[j][c]
+                                    - vbt[c]
+                                        .iter()
+                                        .zip(&abt[j])
+                                        .fold(0.0f32, |acc, (p, q)| acc + p * q)
+                            })
+                            .collect()
+                    })
                     .collect();
                 let mut tt = binary(&sa.t, &d);
                 relu(&mut tt);
@@ -220,14 +303,29 @@ pub fn describe(blob: &Blob<'_>, points: &[[f32; 3]]) -> Vec<f32> {
             for sa in t.sa.iter().take(cfg.n_sa as usize) {
                 let q = real(&sa.q, &x);
                 let v = real(&sa.v, &x);
-                let mut energy: Vec<Vec<f32>> =
-                    (0..n).map(|i| (0..n).map(|j| q[i].iter().zip(&q[j]).fold(0.0f32, |a, (x, y)| a + x * y)).collect()).collect();
+                let mut energy: Vec<Vec<f32>> = (0..n)
+                    .map(|i| {
+                        (0..n)
+                            .map(|j| q[i].iter().zip(&q[j]).fold(0.0f32, |a, (x, y)| a + x * y))
+                            .collect()
+                    })
+                    .collect();
                 softmax_rows(&mut energy);
                 let a = column_normalise(&energy);
                 let vt = transpose(&v);
                 let at = transpose(&a);
                 let d: Vec<Vec<f32>> = (0..n)
-                    .map(|j| (0..x[0].len()).map(|c| x[j][c] - vt[c].iter().zip(&at[j]).fold(0.0f32, |acc, (p, q)| acc + p * q)).collect())
+                    .map(|j| {
+                        (0..x[0].len())
+                            .map(|c| {
+                                x[j][c]
+                                    - vt[c]
+                                        .iter()
+                                        .zip(&at[j])
+                                        .fold(0.0f32, |acc, (p, q)| acc + p * q)
+                            })
+                            .collect()
+                    })
                     .collect();
                 let mut tt = real(&sa.t, &d);
                 relu(&mut tt);
@@ -240,14 +338,21 @@ pub fn describe(blob: &Blob<'_>, points: &[[f32; 3]]) -> Vec<f32> {
         }
     };
     z_parts.push(f1);
-    let z: Vec<Vec<f32>> = (0..n).map(|i| z_parts.iter().flat_map(|p| p[i].iter().copied()).collect()).collect();
+    let z: Vec<Vec<f32>> = (0..n)
+        .map(|i| z_parts.iter().flat_map(|p| p[i].iter().copied()).collect())
+        .collect();
     let y = match fused {
         Fuse::Binary(l) => binary(&l, &z),
         Fuse::Real(l) => real(&l, &z),
     };
     let slope = cfg.fuse_slope;
-    let g: Vec<f32> =
-        (0..cfg.c_fuse as usize).map(|o| y.iter().map(|r| if r[o] >= 0.0 { r[o] } else { slope * r[o] }).fold(f32::NEG_INFINITY, f32::max)).collect();
+    let g: Vec<f32> = (0..cfg.c_fuse as usize)
+        .map(|o| {
+            y.iter()
+                .map(|r| if r[o] >= 0.0 { r[o] } else { slope * r[o] })
+                .fold(f32::NEG_INFINITY, f32::max)
+        })
+        .collect();
     match &blob.head {
         Some(h) => real(h, &[g]).remove(0),
         None => g,

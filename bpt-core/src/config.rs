@@ -100,7 +100,14 @@ impl ModelConfig {
     /// Checks that every size is in range and the sizes agree with each other.
     pub fn validate(&self) -> Result<(), FormatError> {
         let dims = [
-            self.c_emb, self.s1_k, self.c1, self.s2_k, self.c2, self.c_qk, self.c_fuse, self.d_out,
+            self.c_emb,
+            self.s1_k,
+            self.c1,
+            self.s2_k,
+            self.c2,
+            self.c_qk,
+            self.c_fuse,
+            self.d_out,
         ];
         let bad = |what| Err(FormatError::InconsistentConfig { what });
         if dims.iter().any(|&d| d == 0 || d > MAX_DIM) {

@@ -18,7 +18,9 @@ use crate::error::FormatError;
 use bytemuck::{Pod, Zeroable};
 
 #[cfg(target_endian = "big")]
-compile_error!("bpt-core reads little-endian blobs in place and supports little-endian targets only");
+compile_error!(
+    "bpt-core reads little-endian blobs in place and supports little-endian targets only"
+);
 
 /// The four bytes every blob starts with.
 pub const MAGIC: [u8; 4] = *b"BPTM";
@@ -256,7 +258,10 @@ impl<'a> RealWeights<'a> {
         match *self {
             RealWeights::F32(w) => RealWeights::F32(w.get(r).unwrap_or(&[])),
             RealWeights::F16(w) => RealWeights::F16(w.get(r).unwrap_or(&[])),
-            RealWeights::I8 { q, scale } => RealWeights::I8 { q: q.get(r).unwrap_or(&[]), scale },
+            RealWeights::I8 { q, scale } => RealWeights::I8 {
+                q: q.get(r).unwrap_or(&[]),
+                scale,
+            },
         }
     }
 }
@@ -276,7 +281,12 @@ pub struct RealLayer<'a> {
 
 impl Default for RealLayer<'_> {
     fn default() -> Self {
-        RealLayer { c_in: 0, c_out: 0, w: RealWeights::F32(&[]), bias: &[] }
+        RealLayer {
+            c_in: 0,
+            c_out: 0,
+            w: RealWeights::F32(&[]),
+            bias: &[],
+        }
     }
 }
 
@@ -399,7 +409,10 @@ pub fn parse_header(bytes: &[u8]) -> Result<Header, FormatError> {
         reserved: read_u32(bytes, 28),
     };
     if h.total_len as usize != bytes.len() {
-        return Err(FormatError::LengthMismatch { declared: h.total_len as usize, actual: bytes.len() });
+        return Err(FormatError::LengthMismatch {
+            declared: h.total_len as usize,
+            actual: bytes.len(),
+        });
     }
     let body = bytes.len() - 4;
     let stored = read_u32(bytes, body);
@@ -408,7 +421,9 @@ pub fn parse_header(bytes: &[u8]) -> Result<Header, FormatError> {
         return Err(FormatError::Checksum { stored, computed });
     }
     if h.flags != 0 || h.reserved != 0 {
-        return Err(FormatError::BadHeader { what: "reserved field not zero" });
+        return Err(FormatError::BadHeader {
+            what: "reserved field not zero",
+        });
     }
     Ok(h)
 }
@@ -423,7 +438,10 @@ impl<'a> Sections<'a> {
         let (off, len) = (off as usize, len as usize);
         let err = FormatError::SectionOutOfRange { index };
         if len != want {
-            return Err(FormatError::BadLayerTable { index, what: "section length differs from the layer's sizes" });
+            return Err(FormatError::BadLayerTable {
+                index,
+                what: "section length differs from the layer's sizes",
+            });
         }
         if len == 0 {
             return Ok(&[]);
@@ -463,30 +481,51 @@ impl<'a> Blob<'a> {
         let h = parse_header(bytes)?;
         let config_len = h.config_len as usize;
         if config_len == 0 || config_len > MAX_CONFIG_LEN {
-            return Err(FormatError::BadHeader { what: "config length" });
+            return Err(FormatError::BadHeader {
+                what: "config length",
+            });
         }
-        let cfg_bytes = bytes.get(HEADER_LEN..HEADER_LEN + config_len).ok_or(FormatError::BadHeader { what: "config length" })?;
-        let (config, rest): (ModelConfig, &[u8]) = postcard::take_from_bytes(cfg_bytes).map_err(|_| FormatError::BadConfig)?;
+        let cfg_bytes =
+            bytes
+                .get(HEADER_LEN..HEADER_LEN + config_len)
+                .ok_or(FormatError::BadHeader {
+                    what: "config length",
+                })?;
+        let (config, rest): (ModelConfig, &[u8]) =
+            postcard::take_from_bytes(cfg_bytes).map_err(|_| FormatError::BadConfig)?;
         if !rest.is_empty() {
             return Err(FormatError::BadConfig);
         }
         config.validate()?;
         let n_layers = layer_count(&config);
         if h.layer_count as usize != n_layers {
-            return Err(FormatError::BadHeader { what: "layer count disagrees with the configuration" });
+            return Err(FormatError::BadHeader {
+                what: "layer count disagrees with the configuration",
+            });
         }
         let table_off = h.layer_table_off as usize;
         if table_off != align_up(HEADER_LEN + config_len) {
-            return Err(FormatError::BadHeader { what: "layer table offset" });
+            return Err(FormatError::BadHeader {
+                what: "layer table offset",
+            });
         }
         let table_end = table_off + n_layers * RECORD_LEN;
         let data_off = h.data_off as usize;
         let body_end = bytes.len() - 4;
         if data_off != align_up(table_end) || data_off > body_end {
-            return Err(FormatError::BadHeader { what: "data offset" });
+            return Err(FormatError::BadHeader {
+                what: "data offset",
+            });
         }
-        let table: &[LayerRecord] = cast(bytes.get(table_off..table_end).ok_or(FormatError::BadHeader { what: "layer table" })?)?;
-        let sections = Sections { bytes, data: data_off..body_end };
+        let table: &[LayerRecord] = cast(bytes.get(table_off..table_end).ok_or(
+            FormatError::BadHeader {
+                what: "layer table",
+            },
+        )?)?;
+        let sections = Sections {
+            bytes,
+            data: data_off..body_end,
+        };
 
         let mut blob = Blob {
             config,
@@ -502,7 +541,8 @@ impl<'a> Blob<'a> {
         for (i, rec) in table.iter().enumerate() {
             let index = i as u8;
             let bad = |what| FormatError::BadLayerTable { index, what };
-            let (kind, block, c_in, c_out) = expected_layer(&config, i).ok_or(bad("unexpected layer"))?;
+            let (kind, block, c_in, c_out) =
+                expected_layer(&config, i).ok_or(bad("unexpected layer"))?;
             if rec.kind != kind as u8 || rec.block != block {
                 return Err(bad("layer kind or order differs from the configuration"));
             }
@@ -543,7 +583,16 @@ impl<'a> Blob<'a> {
                     place(t, kind, block, layer);
                 }
             } else {
-                let encoding = if matches!(kind, LayerKind::Embed1 | LayerKind::Embed2 | LayerKind::Local0A | LayerKind::Local0B | LayerKind::Local1A | LayerKind::Local1B | LayerKind::Head) {
+                let encoding = if matches!(
+                    kind,
+                    LayerKind::Embed1
+                        | LayerKind::Embed2
+                        | LayerKind::Local0A
+                        | LayerKind::Local0B
+                        | LayerKind::Local1A
+                        | LayerKind::Local1B
+                        | LayerKind::Head
+                ) {
                     real_encoding(config.real_dtype)
                 } else {
                     Encoding::RealF32
@@ -551,7 +600,10 @@ impl<'a> Blob<'a> {
                 if rec.encoding != encoding as u8 {
                     return Err(bad("real layer encoding differs from the configuration"));
                 }
-                if rec.binarizer != Binarizer::None as u8 || rec.alpha != 0.0 || rec.threshold != 0.0 {
+                if rec.binarizer != Binarizer::None as u8
+                    || rec.alpha != 0.0
+                    || rec.threshold != 0.0
+                {
                     return Err(bad("a real layer has binary parameters"));
                 }
                 let (wl, sl, hl) = section_lens(encoding, ci, co);
@@ -579,7 +631,12 @@ impl<'a> Blob<'a> {
                 if encoding != Encoding::RealI8 && rec.scale_len != 0 {
                     return Err(bad("unexpected scale section"));
                 }
-                let layer = RealLayer { c_in: ci, c_out: co, w, bias: sections.f32s(rec.shift_off, rec.shift_len, hl, index)? };
+                let layer = RealLayer {
+                    c_in: ci,
+                    c_out: co,
+                    w,
+                    bias: sections.f32s(rec.shift_off, rec.shift_len, hl, index)?,
+                };
                 match kind {
                     LayerKind::Embed1 => blob.embed[0] = layer,
                     LayerKind::Embed2 => blob.embed[1] = layer,
@@ -670,8 +727,14 @@ mod tests {
         let c = ModelConfig::DEFAULT;
         assert_eq!(layer_count(&c), 8 + 12 + 2);
         assert_eq!(expected_layer(&c, 8), Some((LayerKind::SaQ, 0, 256, 64)));
-        assert_eq!(expected_layer(&c, 20), Some((LayerKind::Fuse, 0, 1280, 1024)));
-        assert_eq!(expected_layer(&c, 21), Some((LayerKind::Head, 0, 1024, 256)));
+        assert_eq!(
+            expected_layer(&c, 20),
+            Some((LayerKind::Fuse, 0, 1280, 1024))
+        );
+        assert_eq!(
+            expected_layer(&c, 21),
+            Some((LayerKind::Head, 0, 1024, 256))
+        );
         assert_eq!(expected_layer(&c, 22), None);
     }
 }

@@ -25,7 +25,10 @@
 //! bit-identical floats, and the bits binarized from them are identical too.
 #![no_std]
 #![deny(missing_docs)]
-#![cfg_attr(not(any(target_arch = "x86_64", target_arch = "aarch64")), forbid(unsafe_code))]
+#![cfg_attr(
+    not(any(target_arch = "x86_64", target_arch = "aarch64")),
+    forbid(unsafe_code)
+)]
 
 #[cfg(feature = "std")]
 extern crate std;

@@ -22,12 +22,20 @@ pub struct Carver<'a> {
 impl<'a> Carver<'a> {
     /// A carver over real memory; `buf` must start 16-byte aligned.
     pub fn new(buf: &'a mut [u8]) -> Self {
-        Carver { buf: Some(buf), pos: 0, peak: 0 }
+        Carver {
+            buf: Some(buf),
+            pos: 0,
+            peak: 0,
+        }
     }
 
     /// A carver that only counts (every buffer it returns is empty).
     pub fn counting() -> Self {
-        Carver { buf: None, pos: 0, peak: 0 }
+        Carver {
+            buf: None,
+            pos: 0,
+            peak: 0,
+        }
     }
 
     /// Whether buffers are real.
@@ -47,10 +55,17 @@ impl<'a> Carver<'a> {
 
     /// Takes `n` values of `T` (zeroed for real memory).
     pub fn take<T: Pod>(&mut self, n: usize) -> Result<&'a mut [T], Error> {
-        let bytes = n.checked_mul(core::mem::size_of::<T>()).ok_or(Error::TooManyPoints { got: n })?;
-        let padded = bytes.div_ceil(ALIGN).checked_mul(ALIGN).ok_or(Error::TooManyPoints { got: n })?;
+        let bytes = n
+            .checked_mul(core::mem::size_of::<T>())
+            .ok_or(Error::TooManyPoints { got: n })?;
+        let padded = bytes
+            .div_ceil(ALIGN)
+            .checked_mul(ALIGN)
+            .ok_or(Error::TooManyPoints { got: n })?;
         let start = self.pos;
-        self.pos = start.checked_add(padded).ok_or(Error::TooManyPoints { got: n })?;
+        self.pos = start
+            .checked_add(padded)
+            .ok_or(Error::TooManyPoints { got: n })?;
         self.peak = self.peak.max(self.pos);
         match self.buf.take() {
             None => Ok(Default::default()),
@@ -58,13 +73,19 @@ impl<'a> Carver<'a> {
                 if buf.len() < padded {
                     let got = start + buf.len();
                     self.buf = Some(buf);
-                    return Err(Error::ArenaTooSmall { needed: self.pos, got });
+                    return Err(Error::ArenaTooSmall {
+                        needed: self.pos,
+                        got,
+                    });
                 }
                 let (head, tail) = buf.split_at_mut(padded);
                 self.buf = Some(tail);
                 let head = &mut head[..bytes];
                 head.fill(0);
-                bytemuck::try_cast_slice_mut(head).map_err(|_| Error::ArenaTooSmall { needed: self.pos, got: start })
+                bytemuck::try_cast_slice_mut(head).map_err(|_| Error::ArenaTooSmall {
+                    needed: self.pos,
+                    got: start,
+                })
             }
         }
     }
@@ -72,7 +93,11 @@ impl<'a> Carver<'a> {
     /// A carver over the remaining memory, for buffers that die before the
     /// next phase. Call [`Carver::join`] with its peak when it is dropped.
     pub fn sub(&mut self) -> Carver<'_> {
-        Carver { buf: self.buf.as_deref_mut(), pos: self.pos, peak: self.pos }
+        Carver {
+            buf: self.buf.as_deref_mut(),
+            pos: self.pos,
+            peak: self.pos,
+        }
     }
 
     /// Records the peak of a finished sub-carver.

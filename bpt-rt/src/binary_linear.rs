@@ -3,7 +3,7 @@
 //! folded into a per-channel `scale` and `shift`.
 
 use bpt_core::bits;
-use bpt_core::format::{BinaryLayer, Binarizer};
+use bpt_core::format::{Binarizer, BinaryLayer};
 use bpt_core::kernels::{and_dots, xor_dots};
 
 /// The integer dot products of one packed input row `x` with every weight row.

@@ -52,13 +52,21 @@ impl fmt::Display for Error {
             Self::TooFewPoints { got, need } => {
                 write!(f, "cloud has {got} points, the model needs at least {need}")
             }
-            Self::TooManyPoints { got } => write!(f, "cloud has {got} points, more than the runtime supports"),
-            Self::BadPoint { index } => write!(f, "point {index} has a NaN, infinite or out-of-range coordinate"),
+            Self::TooManyPoints { got } => {
+                write!(f, "cloud has {got} points, more than the runtime supports")
+            }
+            Self::BadPoint { index } => write!(
+                f,
+                "point {index} has a NaN, infinite or out-of-range coordinate"
+            ),
             Self::ArenaTooSmall { needed, got } => {
                 write!(f, "arena too small: {got} bytes given, {needed} needed")
             }
             Self::OutputLength { expected, got } => {
-                write!(f, "descriptor buffer has {got} floats, the model gives {expected}")
+                write!(
+                    f,
+                    "descriptor buffer has {got} floats, the model gives {expected}"
+                )
             }
             Self::NonFinite => write!(f, "computation produced a non-finite value"),
         }

@@ -48,7 +48,12 @@ mod tests {
     #[test]
     fn picks_farthest_with_lowest_index_ties() {
         // 0 at the origin; 1 and 3 equally far; 2 near.
-        let p = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.1, 0.0, 0.0], [-1.0, 0.0, 0.0]];
+        let p = [
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [0.1, 0.0, 0.0],
+            [-1.0, 0.0, 0.0],
+        ];
         let mut md = [0.0; 4];
         let mut out = [0u32; 4];
         fps(&p, &mut md, &mut out);

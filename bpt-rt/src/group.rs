@@ -37,14 +37,20 @@ pub(crate) struct GroupScratch<'a> {
 
 impl<'a> GroupScratch<'a> {
     /// Carves the scratch of stage `stage` (0 or 1) for `n_in` input points.
-    pub(crate) fn carve(c: &mut Carver<'a>, blob: &Blob<'_>, stage: usize, n_in: usize) -> Result<Self, Error> {
+    pub(crate) fn carve(
+        c: &mut Carver<'a>,
+        blob: &Blob<'_>,
+        stage: usize,
+        n_in: usize,
+    ) -> Result<Self, Error> {
         let cfg = &blob.config;
         let (k, c_src, c_half, c_out) = if stage == 0 {
             (cfg.s1_k, 3, cfg.c_emb, cfg.c1)
         } else {
             (cfg.s2_k, cfg.c1, cfg.c1, cfg.c2)
         };
-        let (k, c_src, c_half, c_out) = (k as usize, c_src as usize, c_half as usize, c_out as usize);
+        let (k, c_src, c_half, c_out) =
+            (k as usize, c_src as usize, c_half as usize, c_out as usize);
         let emb = if stage == 0 { k * c_half } else { 0 };
         Ok(GroupScratch {
             mindist: c.take(n_in)?,
@@ -66,7 +72,14 @@ impl<'a> GroupScratch<'a> {
 
 /// The embedding `f = relu(bn2(conv2 relu(bn1(conv1 p))))` of `rows` points
 /// (`xyz` is `rows x 3`), into `f` via the hidden buffer `e1`.
-pub(crate) fn embed(blob: &Blob<'_>, xyz: &[f32], rows: usize, e1: &mut [f32], f: &mut [f32], wrow: &mut [f32]) {
+pub(crate) fn embed(
+    blob: &Blob<'_>,
+    xyz: &[f32],
+    rows: usize,
+    e1: &mut [f32],
+    f: &mut [f32],
+    wrow: &mut [f32],
+) {
     let [l1, l2] = &blob.embed;
     gemm(xyz, rows, 3, &l1.w, l1.c_out, Some(l1.bias), e1, wrow);
     relu(&mut e1[..rows * l1.c_out]);
@@ -117,12 +130,25 @@ fn local_op(
 /// Stage 1: FPS of `s1_points` centroids among `points` (indices into
 /// `idx`, coordinates into `xyz`), the local op on embedded neighbours, one
 /// `c1` token per centroid into `tokens`.
-pub(crate) fn stage1(blob: &Blob<'_>, points: &[[f32; 3]], idx: &mut [u32], xyz: &mut [[f32; 3]], tokens: &mut [f32], s: &mut GroupScratch<'_>) {
+pub(crate) fn stage1(
+    blob: &Blob<'_>,
+    points: &[[f32; 3]],
+    idx: &mut [u32],
+    xyz: &mut [[f32; 3]],
+    tokens: &mut [f32],
+    s: &mut GroupScratch<'_>,
+) {
     let cfg = &blob.config;
     let (k, c_emb, c1) = (cfg.s1_k as usize, cfg.c_emb as usize, cfg.c1 as usize);
     fps(points, s.mindist, idx);
-    for ((ci, x), tok) in idx.iter().zip(xyz.iter_mut()).zip(tokens.chunks_exact_mut(c1)) {
-        let Some(c) = points.get(*ci as usize) else { return };
+    for ((ci, x), tok) in idx
+        .iter()
+        .zip(xyz.iter_mut())
+        .zip(tokens.chunks_exact_mut(c1))
+    {
+        let Some(c) = points.get(*ci as usize) else {
+            return;
+        };
         *x = *c;
         embed(blob, c, 1, s.chid, s.cfeat, s.wrow);
         knn(points, c, s.kd, s.ki);
@@ -132,7 +158,18 @@ pub(crate) fn stage1(blob: &Blob<'_>, points: &[[f32; 3]], idx: &mut [u32], xyz:
             }
         }
         embed(blob, s.gathered, k, s.e1, s.f, s.wrow);
-        local_op(&blob.local[0], s.f, k, &s.cfeat[..c_emb], s.cu, s.cproj, s.h1, s.h2, s.wrow, tok);
+        local_op(
+            &blob.local[0],
+            s.f,
+            k,
+            &s.cfeat[..c_emb],
+            s.cu,
+            s.cproj,
+            s.h1,
+            s.h2,
+            s.wrow,
+            tok,
+        );
     }
 }
 
@@ -153,7 +190,9 @@ pub(crate) fn stage2(
     fps(xyz1, s.mindist, idx);
     for (t, ci) in idx.iter().enumerate() {
         let ci = *ci as usize;
-        let (Some(c), Some(cf)) = (xyz1.get(ci), tokens1.get(ci * c1..(ci + 1) * c1)) else { return };
+        let (Some(c), Some(cf)) = (xyz1.get(ci), tokens1.get(ci * c1..(ci + 1) * c1)) else {
+            return;
+        };
         s.cfeat.copy_from_slice(cf);
         knn(xyz1, c, s.kd, s.ki);
         for (g, &j) in s.gathered.chunks_exact_mut(c1).zip(s.ki.iter()) {
@@ -162,7 +201,18 @@ pub(crate) fn stage2(
                 g.copy_from_slice(src);
             }
         }
-        local_op(&blob.local[1], s.gathered, k, s.cfeat, s.cu, s.cproj, s.h1, s.h2, s.wrow, row);
+        local_op(
+            &blob.local[1],
+            s.gathered,
+            k,
+            s.cfeat,
+            s.cu,
+            s.cproj,
+            s.h1,
+            s.h2,
+            s.wrow,
+            row,
+        );
         emit(t, row);
     }
 }

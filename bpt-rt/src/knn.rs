@@ -38,7 +38,11 @@ mod tests {
     use super::*;
 
     fn brute(points: &[[f32; 3]], c: &[f32; 3], k: usize) -> std::vec::Vec<u32> {
-        let mut v: std::vec::Vec<(f32, u32)> = points.iter().enumerate().map(|(i, p)| (dist2(p, c), i as u32)).collect();
+        let mut v: std::vec::Vec<(f32, u32)> = points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (dist2(p, c), i as u32))
+            .collect();
         v.sort_by(|a, b| a.0.partial_cmp(&b.0).unwrap().then(a.1.cmp(&b.1)));
         v.iter().take(k).map(|x| x.1).collect()
     }
@@ -47,7 +51,13 @@ mod tests {
 
     #[test]
     fn ties_take_lowest_index() {
-        let p = [[1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]];
+        let p = [
+            [1.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0],
+            [-1.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0],
+        ];
         let mut d = [0.0; 3];
         let mut i = [0u32; 3];
         knn(&p, &[0.0; 3], &mut d, &mut i);

@@ -18,6 +18,23 @@ pub struct Model<'a> {
     blob: Blob<'a>,
 }
 
+/// A point of the pipeline reached, for timing probes ([`Model::describe_probed`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[non_exhaustive]
+pub enum Stage {
+    /// Input checks done, about to start.
+    Start,
+    /// Stage 1 (FPS, kNN, embedding of the neighbours, local op) done.
+    Stage1,
+    /// Stage 2 done (`F1` ready).
+    Stage2,
+    /// The transformer module done (pt_last and the attention blocks).
+    Transformer,
+    /// conv_fuse, max-pool and head done.
+    Fuse,
+}
+
 /// Arena bytes per pipeline phase for one cloud size (all in bytes).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
@@ -39,7 +56,9 @@ pub struct ArenaPlan {
 impl<'a> Model<'a> {
     /// Validates `bytes` (see [`bpt_core::Blob::parse`]) and keeps zero-copy views.
     pub fn from_bytes(bytes: &'a [u8]) -> Result<Self, Error> {
-        Ok(Model { blob: Blob::parse(bytes)? })
+        Ok(Model {
+            blob: Blob::parse(bytes)?,
+        })
     }
 
     /// The model configuration.
@@ -67,38 +86,73 @@ impl<'a> Model<'a> {
         let mut plan = ArenaPlan::default();
         let mut c = Carver::counting();
         // Counting never fails except on arithmetic overflow; report that as usize::MAX.
-        match self.pipeline(&mut c, &[], n, &mut [], Some(&mut plan)) {
+        match self.pipeline(&mut c, &[], n, &mut [], Some(&mut plan), &mut |_| {}) {
             Ok(()) => plan,
-            Err(_) => ArenaPlan { total: usize::MAX, ..plan },
+            Err(_) => ArenaPlan {
+                total: usize::MAX,
+                ..plan
+            },
         }
     }
 
     /// Computes the descriptor of `points` into `out` (`d_out` floats), using
     /// only `arena` (at least [`Model::arena_bytes`] of `points.len()`) for
     /// working memory. Never allocates, never panics.
-    pub fn describe(&self, points: &[[f32; 3]], arena: &mut [u8], out: &mut [f32]) -> Result<(), Error> {
+    pub fn describe(
+        &self,
+        points: &[[f32; 3]],
+        arena: &mut [u8],
+        out: &mut [f32],
+    ) -> Result<(), Error> {
+        self.describe_probed(points, arena, out, &mut |_| {})
+    }
+
+    /// [`Model::describe`], calling `probe` as each [`Stage`] is reached (for
+    /// per-stage timing; the probe must not assume anything about the data).
+    pub fn describe_probed(
+        &self,
+        points: &[[f32; 3]],
+        arena: &mut [u8],
+        out: &mut [f32],
+        probe: &mut dyn FnMut(Stage),
+    ) -> Result<(), Error> {
         let cfg = &self.blob.config;
         if out.len() != cfg.d_out as usize {
-            return Err(Error::OutputLength { expected: cfg.d_out as usize, got: out.len() });
+            return Err(Error::OutputLength {
+                expected: cfg.d_out as usize,
+                got: out.len(),
+            });
         }
         let n = points.len();
         if n < cfg.s1_points as usize {
-            return Err(Error::TooFewPoints { got: n, need: cfg.s1_points as usize });
+            return Err(Error::TooFewPoints {
+                got: n,
+                need: cfg.s1_points as usize,
+            });
         }
         if n > MAX_POINTS {
             return Err(Error::TooManyPoints { got: n });
         }
-        if let Some(index) = points.iter().position(|p| !p.iter().all(|v| v.is_finite() && v.abs() <= MAX_COORD)) {
+        if let Some(index) = points
+            .iter()
+            .position(|p| !p.iter().all(|v| v.is_finite() && v.abs() <= MAX_COORD))
+        {
             return Err(Error::BadPoint { index });
         }
         let needed = self.arena_bytes(n);
         if arena.len() < needed {
-            return Err(Error::ArenaTooSmall { needed, got: arena.len() });
+            return Err(Error::ArenaTooSmall {
+                needed,
+                got: arena.len(),
+            });
         }
         let skip = arena.as_ptr().align_offset(ALIGN).min(ALIGN);
-        let arena = arena.get_mut(skip..).ok_or(Error::ArenaTooSmall { needed, got: 0 })?;
+        let arena = arena
+            .get_mut(skip..)
+            .ok_or(Error::ArenaTooSmall { needed, got: 0 })?;
         let mut c = Carver::new(arena);
-        self.pipeline(&mut c, points, n, out, None)?;
+        probe(Stage::Start);
+        self.pipeline(&mut c, points, n, out, None, probe)?;
         if out.iter().any(|v| !v.is_finite()) {
             return Err(Error::NonFinite);
         }
@@ -107,7 +161,15 @@ impl<'a> Model<'a> {
 
     /// The pipeline, once for counting (`c` counting, no computation) and once
     /// for real: the same carving sequence both times.
-    fn pipeline(&self, c: &mut Carver<'_>, points: &[[f32; 3]], n: usize, out: &mut [f32], mut plan: Option<&mut ArenaPlan>) -> Result<(), Error> {
+    fn pipeline(
+        &self,
+        c: &mut Carver<'_>,
+        points: &[[f32; 3]],
+        n: usize,
+        out: &mut [f32],
+        mut plan: Option<&mut ArenaPlan>,
+        probe: &mut dyn FnMut(Stage),
+    ) -> Result<(), Error> {
         let blob = &self.blob;
         let cfg = &blob.config;
         let real = c.is_real();
@@ -140,6 +202,7 @@ impl<'a> Model<'a> {
                 record(&mut |p| p.stage1_scratch = used - after_tokens);
                 if real {
                     group::stage1(blob, points, idx1, xyz1, tokens1, &mut scratch);
+                    probe(Stage::Stage1);
                 }
                 let peak = s.peak();
                 c12.join(peak);
@@ -154,11 +217,18 @@ impl<'a> Model<'a> {
                 if real {
                     match (&blob.transformer, bin_in.as_mut(), fp_in.as_mut()) {
                         (Transformer::Binary(t), Some(bi), _) => {
-                            group::stage2(blob, xyz1, tokens1, idx2, &mut scratch, row, |tok, r| bi.emit(t, cfg, tok, r))
+                            group::stage2(blob, xyz1, tokens1, idx2, &mut scratch, row, |tok, r| {
+                                bi.emit(t, cfg, tok, r)
+                            })
                         }
-                        (_, _, Some(fi)) => group::stage2(blob, xyz1, tokens1, idx2, &mut scratch, row, |tok, r| fi.emit(cfg, tok, r)),
+                        (_, _, Some(fi)) => {
+                            group::stage2(blob, xyz1, tokens1, idx2, &mut scratch, row, |tok, r| {
+                                fi.emit(cfg, tok, r)
+                            })
+                        }
                         _ => {}
                     }
+                    probe(Stage::Stage2);
                 }
                 let peak = s.peak();
                 c12.join(peak);
@@ -172,13 +242,29 @@ impl<'a> Model<'a> {
                 (Transformer::Binary(t), Some(bi), _) => {
                     let mut scratch = BinaryScratch::carve(&mut s, cfg)?;
                     if real {
-                        transformer::run_binary(t, blob.head.as_ref(), cfg, bi, &mut scratch, out);
+                        transformer::run_binary(
+                            t,
+                            blob.head.as_ref(),
+                            cfg,
+                            bi,
+                            &mut scratch,
+                            out,
+                            probe,
+                        );
                     }
                 }
                 (Transformer::Fp(t), _, Some(fi)) => {
                     let mut scratch = FpScratch::carve(&mut s, cfg)?;
                     if real {
-                        transformer::run_fp(t, blob.head.as_ref(), cfg, fi, &mut scratch, out);
+                        transformer::run_fp(
+                            t,
+                            blob.head.as_ref(),
+                            cfg,
+                            fi,
+                            &mut scratch,
+                            out,
+                            probe,
+                        );
                     }
                 }
                 _ => {}

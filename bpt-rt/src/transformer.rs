@@ -12,6 +12,7 @@
 use crate::arena::Carver;
 use crate::binary_linear::{self as bl, mean, sum_abs};
 use crate::error::Error;
+use crate::model::Stage;
 use bpt_core::bits;
 use bpt_core::format::{BinaryLayer, RealLayer, TransformerLayers};
 use bpt_core::kernels::{and_dots, gemm, relu, xor_dots};
@@ -39,7 +40,13 @@ impl<'a> BinaryInput<'a> {
     }
 
     /// Stores token `t` of `F1`.
-    pub(crate) fn emit(&mut self, t: &TransformerLayers<BinaryLayer<'_>>, cfg: &ModelConfig, token: usize, row: &[f32]) {
+    pub(crate) fn emit(
+        &mut self,
+        t: &TransformerLayers<BinaryLayer<'_>>,
+        cfg: &ModelConfig,
+        token: usize,
+        row: &[f32],
+    ) {
         let c2 = cfg.c2 as usize;
         let (w2, wz) = (bits::words(c2), bits::words(cfg.z_channels()));
         if let Some(b) = self.f1_bits.get_mut(token * w2..(token + 1) * w2) {
@@ -109,7 +116,9 @@ fn row<T>(m: &[T], i: usize, stride: usize) -> &[T] {
 
 /// Softmax of `e` in place (max subtracted, libm's `expf` on every target).
 fn softmax(e: &mut [f32]) {
-    let m = e.iter().fold(f32::NEG_INFINITY, |a, &b| if b > a { b } else { a });
+    let m = e
+        .iter()
+        .fold(f32::NEG_INFINITY, |a, &b| if b > a { b } else { a });
     let mut sum = 0.0f32;
     for v in e.iter_mut() {
         *v = libm::expf(*v - m);
@@ -121,7 +130,15 @@ fn softmax(e: &mut [f32]) {
 }
 
 /// Row `i` of the binary energy `E[i][j] = beta_Q^2 * sum_c sign(Q_ic) sign(Q_jc)`, softmaxed.
-fn binary_attention_row(qb: &[u32], wq: usize, qk: usize, i: usize, bq2: f32, dots: &mut [i32], out: &mut [f32]) {
+fn binary_attention_row(
+    qb: &[u32],
+    wq: usize,
+    qk: usize,
+    i: usize,
+    bq2: f32,
+    dots: &mut [i32],
+    out: &mut [f32],
+) {
     let n = out.len();
     xor_dots(row(qb, i, wq), qb, wq, qk, &mut dots[..n]);
     for (e, &d) in out.iter_mut().zip(dots.iter()) {
@@ -138,10 +155,16 @@ pub(crate) fn run_binary(
     input: &mut BinaryInput<'_>,
     s: &mut BinaryScratch<'_>,
     out: &mut [f32],
+    probe: &mut dyn FnMut(Stage),
 ) {
     let n = cfg.s2_points as usize;
     let (c2, qk, n_sa) = (cfg.c2 as usize, cfg.c_qk as usize, cfg.n_sa as usize);
-    let (w2, wq, wn, wz) = (bits::words(c2), bits::words(qk), bits::words(n), bits::words(cfg.z_channels()));
+    let (w2, wq, wn, wz) = (
+        bits::words(c2),
+        bits::words(qk),
+        bits::words(n),
+        bits::words(cfg.z_channels()),
+    );
     let nc = n * c2;
 
     // pt_last.conv1 on H(F1): its output only feeds conv2 through H, so keep bits.
@@ -244,6 +267,7 @@ pub(crate) fn run_binary(
         z_sum += x_sum;
     }
 
+    probe(Stage::Transformer);
     // conv_fuse on H(Z), leaky activation, max over tokens.
     let cf = cfg.c_fuse as usize;
     let beta_z = mean(z_sum, n * cfg.z_channels());
@@ -254,6 +278,7 @@ pub(crate) fn run_binary(
         pool_leaky(&s.row[..cf], cfg.fuse_slope, s.pooled);
     }
     apply_head(head, s.pooled, out, s.wrow);
+    probe(Stage::Fuse);
 }
 
 /// `pooled = max(pooled, leaky(y))`.
@@ -285,7 +310,9 @@ pub(crate) struct FpInput<'a> {
 
 impl<'a> FpInput<'a> {
     pub(crate) fn carve(c: &mut Carver<'a>, cfg: &ModelConfig) -> Result<Self, Error> {
-        Ok(FpInput { z: c.take(cfg.s2_points as usize * cfg.z_channels())? })
+        Ok(FpInput {
+            z: c.take(cfg.s2_points as usize * cfg.z_channels())?,
+        })
     }
 
     pub(crate) fn emit(&mut self, cfg: &ModelConfig, token: usize, row: &[f32]) {
@@ -343,12 +370,29 @@ fn fp_attention_row(q: &[f32], qk: usize, i: usize, out: &mut [f32]) {
 }
 
 /// Runs the fp transformer, conv_fuse, max-pool and head.
-pub(crate) fn run_fp(t: &TransformerLayers<RealLayer<'_>>, head: Option<&RealLayer<'_>>, cfg: &ModelConfig, input: &mut FpInput<'_>, s: &mut FpScratch<'_>, out: &mut [f32]) {
+pub(crate) fn run_fp(
+    t: &TransformerLayers<RealLayer<'_>>,
+    head: Option<&RealLayer<'_>>,
+    cfg: &ModelConfig,
+    input: &mut FpInput<'_>,
+    s: &mut FpScratch<'_>,
+    out: &mut [f32],
+    probe: &mut dyn FnMut(Stage),
+) {
     let n = cfg.s2_points as usize;
     let (c2, qk, n_sa) = (cfg.c2 as usize, cfg.c_qk as usize, cfg.n_sa as usize);
     let nc = n * c2;
     let [pt1, pt2] = &t.pt;
-    gemm(&input.z[..nc], n, c2, &pt1.w, c2, Some(pt1.bias), s.h, s.wrow);
+    gemm(
+        &input.z[..nc],
+        n,
+        c2,
+        &pt1.w,
+        c2,
+        Some(pt1.bias),
+        s.h,
+        s.wrow,
+    );
     relu(&mut s.h[..nc]);
     gemm(s.h, n, c2, &pt2.w, c2, Some(pt2.bias), s.x, s.wrow);
     relu(&mut s.x[..nc]);
@@ -386,18 +430,32 @@ pub(crate) fn run_fp(t: &TransformerLayers<RealLayer<'_>>, head: Option<&RealLay
             dst.copy_from_slice(&s.x[..nc]);
         }
     }
+    probe(Stage::Transformer);
     // Z = concat(x_1, .., x_n_sa, F1) per token, conv_fuse, leaky, max.
     let cf = cfg.c_fuse as usize;
     s.pooled.fill(f32::NEG_INFINITY);
     for i in 0..n {
         for seg in 0..=n_sa {
             let src = if seg < n_sa { seg + 1 } else { 0 };
-            if let (Some(d), Some(z)) = (s.zrow.get_mut(seg * c2..(seg + 1) * c2), input.z.get(src * nc + i * c2..src * nc + (i + 1) * c2)) {
+            if let (Some(d), Some(z)) = (
+                s.zrow.get_mut(seg * c2..(seg + 1) * c2),
+                input.z.get(src * nc + i * c2..src * nc + (i + 1) * c2),
+            ) {
                 d.copy_from_slice(z);
             }
         }
-        gemm(s.zrow, 1, cfg.z_channels(), &t.fuse.w, cf, Some(t.fuse.bias), s.row, s.wrow);
+        gemm(
+            s.zrow,
+            1,
+            cfg.z_channels(),
+            &t.fuse.w,
+            cf,
+            Some(t.fuse.bias),
+            s.row,
+            s.wrow,
+        );
         pool_leaky(&s.row[..cf], cfg.fuse_slope, s.pooled);
     }
     apply_head(head, s.pooled, out, s.wrow);
+    probe(Stage::Fuse);
 }

@@ -56,16 +56,20 @@ pub fn gemm(
     debug_assert!(x.len() >= rows * c_in && out.len() >= rows * c_out);
     match *w {
         RealWeights::F32(w) => scalar::gemm_f32(x, rows, c_in, w, c_out, bias, out),
-        RealWeights::F16(h) => scalar::gemm_rows(x, rows, c_in, c_out, bias, out, wrow, |i, dst| {
-            for (d, &v) in dst.iter_mut().zip(h.iter().skip(i * c_out)) {
-                *d = f16_to_f32(v);
-            }
-        }),
-        RealWeights::I8 { q, scale } => scalar::gemm_rows(x, rows, c_in, c_out, bias, out, wrow, |i, dst| {
-            for ((d, &v), &s) in dst.iter_mut().zip(q.iter().skip(i * c_out)).zip(scale) {
-                *d = v as f32 * s;
-            }
-        }),
+        RealWeights::F16(h) => {
+            scalar::gemm_rows(x, rows, c_in, c_out, bias, out, wrow, |i, dst| {
+                for (d, &v) in dst.iter_mut().zip(h.iter().skip(i * c_out)) {
+                    *d = f16_to_f32(v);
+                }
+            })
+        }
+        RealWeights::I8 { q, scale } => {
+            scalar::gemm_rows(x, rows, c_in, c_out, bias, out, wrow, |i, dst| {
+                for ((d, &v), &s) in dst.iter_mut().zip(q.iter().skip(i * c_out)).zip(scale) {
+                    *d = v as f32 * s;
+                }
+            })
+        }
     }
 }
 

@@ -26,7 +26,15 @@ pub fn and_dot(x: &[u32], w: &[u32], nbits: usize) -> i32 {
 }
 
 /// `out[r][o] = bias[o] + sum_i x[r][i] * w[i][o]`, ascending `i`.
-pub fn gemm(x: &[f32], rows: usize, c_in: usize, w: &[f32], c_out: usize, bias: Option<&[f32]>, out: &mut [f32]) {
+pub fn gemm(
+    x: &[f32],
+    rows: usize,
+    c_in: usize,
+    w: &[f32],
+    c_out: usize,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+) {
     for r in 0..rows {
         for o in 0..c_out {
             let mut acc = bias.map_or(0.0, |b| b[o]);

@@ -40,12 +40,24 @@ fn init_rows(out: &mut [f32], rows: usize, c_out: usize, bias: Option<&[f32]>) {
 }
 
 /// f32 GEMM, see [`super::gemm`].
-pub fn gemm_f32(x: &[f32], rows: usize, c_in: usize, w: &[f32], c_out: usize, bias: Option<&[f32]>, out: &mut [f32]) {
+pub fn gemm_f32(
+    x: &[f32],
+    rows: usize,
+    c_in: usize,
+    w: &[f32],
+    c_out: usize,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+) {
     init_rows(out, rows, c_out, bias);
     if c_out == 0 || c_in == 0 {
         return;
     }
-    for (xr, orow) in x.chunks_exact(c_in).zip(out.chunks_exact_mut(c_out)).take(rows) {
+    for (xr, orow) in x
+        .chunks_exact(c_in)
+        .zip(out.chunks_exact_mut(c_out))
+        .take(rows)
+    {
         for (&xv, wr) in xr.iter().zip(w.chunks_exact(c_out)) {
             for (d, &wv) in orow.iter_mut().zip(wr) {
                 *d += xv * wv;
@@ -67,13 +79,19 @@ pub fn gemm_rows(
     mut row: impl FnMut(usize, &mut [f32]),
 ) {
     init_rows(out, rows, c_out, bias);
-    let Some(wrow) = wrow.get_mut(..c_out) else { return };
+    let Some(wrow) = wrow.get_mut(..c_out) else {
+        return;
+    };
     if c_out == 0 || c_in == 0 {
         return;
     }
     for i in 0..c_in {
         row(i, wrow);
-        for (xr, orow) in x.chunks_exact(c_in).zip(out.chunks_exact_mut(c_out)).take(rows) {
+        for (xr, orow) in x
+            .chunks_exact(c_in)
+            .zip(out.chunks_exact_mut(c_out))
+            .take(rows)
+        {
             let xv = xr[i];
             for (d, &wv) in orow.iter_mut().zip(wrow.iter()) {
                 *d += xv * wv;
