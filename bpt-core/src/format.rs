@@ -353,6 +353,7 @@ pub struct TransformerLayers<L> {
 
 /// The transformer module in the blob's precision.
 #[derive(Clone, Copy, Debug)]
+#[allow(clippy::large_enum_variant)] // both variants are large; the blob view is built once
 pub enum Transformer<'a> {
     /// BPT.
     Binary(TransformerLayers<BinaryLayer<'a>>),

@@ -43,4 +43,4 @@ mod transformer;
 
 pub use bpt_core::{ModelConfig, Precision};
 pub use error::Error;
-pub use model::{ArenaPlan, Model, MAX_COORD, MAX_POINTS};
+pub use model::{ArenaPlan, Model, Stage, MAX_COORD, MAX_POINTS};
