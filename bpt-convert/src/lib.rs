@@ -8,3 +8,4 @@ pub mod checkpoint;
 pub mod cloud;
 pub mod convert;
 pub mod reference;
+pub mod report;

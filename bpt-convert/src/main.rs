@@ -69,6 +69,17 @@ enum Cmd {
         #[arg(long, default_value_t = 0.5)]
         act_threshold: f32,
     },
+    /// Memory budget of a blob: flash per layer, arena for N points, work per stage.
+    Report {
+        /// Model blob.
+        model: PathBuf,
+        /// Points per cloud.
+        #[arg(long, default_value_t = 4096)]
+        points: usize,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// Print the descriptor of each cloud.
     Describe {
         /// Model blob.
@@ -136,6 +147,27 @@ fn run(cli: Cli) -> Result<()> {
                 act_threshold,
             };
             cmd_convert(&input, &output, &opts)
+        }
+        Cmd::Report {
+            model,
+            points,
+            json,
+        } => {
+            let bytes = load_model(&model)?;
+            let m = Model::from_bytes(bytes.bytes()).map_err(|e| anyhow::anyhow!("{e}"))?;
+            if points < m.config().s1_points as usize {
+                bail!(
+                    "--points {points} is below the model's s1_points ({})",
+                    m.config().s1_points
+                );
+            }
+            let r = bpt_convert::report::report(&m, points);
+            if json {
+                println!("{r}");
+            } else {
+                bpt_convert::report::print_text(&r);
+            }
+            Ok(())
         }
         Cmd::Describe {
             model,

@@ -739,3 +739,36 @@ mod tests {
         assert_eq!(expected_layer(&c, 22), None);
     }
 }
+
+impl<'a> Blob<'a> {
+    /// The layer table of this (validated) blob.
+    pub fn records(&self) -> &'a [LayerRecord] {
+        let h = parse_header(self.bytes).ok();
+        let table = h.and_then(|h| {
+            let off = h.layer_table_off as usize;
+            self.bytes.get(off..off + h.layer_count as usize * RECORD_LEN)
+        });
+        table.and_then(|t| bytemuck::try_cast_slice(t).ok()).unwrap_or(&[])
+    }
+}
+
+/// A layer's name in the checkpoint's terms (`pt_last.sa1.q_conv`, ...).
+pub fn layer_name(kind: u8, block: u8) -> (&'static str, Option<u8>) {
+    let name = match kind {
+        0 => "conv1",
+        1 => "conv2",
+        2 => "gather_local_0.conv1",
+        3 => "gather_local_0.conv2",
+        4 => "gather_local_1.conv1",
+        5 => "gather_local_1.conv2",
+        6 => "pt_last.conv1",
+        7 => "pt_last.conv2",
+        8 => "q_conv",
+        9 => "v_conv",
+        10 => "trans_conv",
+        11 => "conv_fuse",
+        12 => "head",
+        _ => "?",
+    };
+    (name, if (8..=10).contains(&kind) { Some(block + 1) } else { None })
+}

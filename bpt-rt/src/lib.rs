@@ -32,6 +32,7 @@ extern crate std;
 
 pub mod arena;
 pub mod binary_linear;
+pub mod budget;
 pub mod error;
 pub mod fps;
 mod group;
