@@ -10,10 +10,16 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 struct Counting;
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+std::thread_local! {
+    // Only allocations of the thread under test count (tests run in parallel).
+    static WATCHED: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
+        if WATCHED.with(|w| w.get()) {
+            ALLOCS.fetch_add(1, Ordering::SeqCst);
+        }
         // SAFETY: forwarding the caller's layout to the system allocator.
         unsafe { System.alloc(l) }
     }
@@ -38,36 +44,57 @@ fn check_arena(ckpt: &str, opts: bpt_convert::convert::Options, cloud_path: &str
     let mut small = vec![0u8; needed - 1];
     assert_eq!(
         model.describe(&points, &mut small, &mut out),
-        Err(bpt_rt::Error::ArenaTooSmall { needed, got: needed - 1 })
+        Err(bpt_rt::Error::ArenaTooSmall {
+            needed,
+            got: needed - 1
+        })
     );
 
     // A painted arena of exactly the reported size: the run succeeds, and
     // the highest byte it touched is within the reported size.
     let mut arena = vec![PATTERN; needed + 4096];
     let before = ALLOCS.load(Ordering::SeqCst);
-    model.describe(&points, &mut arena[..needed], &mut out).unwrap();
+    model
+        .describe(&points, &mut arena[..needed], &mut out)
+        .unwrap();
     let after = ALLOCS.load(Ordering::SeqCst);
     assert_eq!(after, before, "describe allocated on the heap");
     let last = arena.iter().rposition(|&b| b != PATTERN).unwrap();
     assert!(last < needed);
     assert!(arena[needed..].iter().all(|&b| b == PATTERN));
     // The plan is tight: less than 64 bytes of slack (alignment) beyond the last buffer.
-    assert!(needed - last <= 64, "arena plan has {} unused bytes", needed - last);
+    assert!(
+        needed - last <= 64,
+        "arena plan has {} unused bytes",
+        needed - last
+    );
 }
 
 #[test]
 fn small_binary_arena() {
-    check_arena("small.safetensors", small_opts(Precision::Binary), "tests/fixtures/clouds/small_uniform_256.npy");
+    check_arena(
+        "small.safetensors",
+        small_opts(Precision::Binary),
+        "tests/fixtures/clouds/small_uniform_256.npy",
+    );
 }
 
 #[test]
 fn small_fp_arena() {
-    check_arena("small.safetensors", small_opts(Precision::Fp), "tests/fixtures/clouds/small_scene_256.npy");
+    check_arena(
+        "small.safetensors",
+        small_opts(Precision::Fp),
+        "tests/fixtures/clouds/small_scene_256.npy",
+    );
 }
 
 #[test]
 fn default_binary_arena() {
-    check_arena("default.safetensors", default_opts(Precision::Binary), "tests/fixtures/clouds/uniform_4096.npy");
+    check_arena(
+        "default.safetensors",
+        default_opts(Precision::Binary),
+        "tests/fixtures/clouds/uniform_4096.npy",
+    );
 }
 
 #[test]
@@ -82,7 +109,10 @@ fn any_point_count_from_s1_points_up() {
         assert!(out.iter().all(|v| v.is_finite()));
     }
     let mut arena = vec![0u8; model.arena_bytes(256)];
-    assert_eq!(model.describe(&all[..63], &mut arena, &mut out), Err(bpt_rt::Error::TooFewPoints { got: 63, need: 64 }));
+    assert_eq!(
+        model.describe(&all[..63], &mut arena, &mut out),
+        Err(bpt_rt::Error::TooFewPoints { got: 63, need: 64 })
+    );
     // Arena sizes grow with the point count (FPS distances), never shrink.
     assert!(model.arena_bytes(64) <= model.arena_bytes(256));
 }
@@ -95,10 +125,19 @@ fn bad_points_and_output_length_are_errors() {
     let mut arena = vec![0u8; model.arena_bytes(pts.len())];
     let mut out = vec![0f32; model.d_out()];
     let mut short = vec![0f32; model.d_out() - 1];
-    assert_eq!(model.describe(&pts, &mut arena, &mut short), Err(bpt_rt::Error::OutputLength { expected: 80, got: 79 }));
+    assert_eq!(
+        model.describe(&pts, &mut arena, &mut short),
+        Err(bpt_rt::Error::OutputLength {
+            expected: 80,
+            got: 79
+        })
+    );
     for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e30] {
         pts[17][1] = bad;
-        assert_eq!(model.describe(&pts, &mut arena, &mut out), Err(bpt_rt::Error::BadPoint { index: 17 }));
+        assert_eq!(
+            model.describe(&pts, &mut arena, &mut out),
+            Err(bpt_rt::Error::BadPoint { index: 17 })
+        );
     }
     // All-identical and duplicated points are valid input with a finite descriptor.
     let same = vec![[0.25f32, -0.5, 0.75]; 256];

@@ -23,33 +23,62 @@ fn tmpdir(name: &str) -> PathBuf {
 fn small_tensors() -> BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)> {
     let bytes = std::fs::read(root().join("tests/fixtures/ckpt/small.safetensors")).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    st.tensors().into_iter().map(|(n, v)| (n, (v.dtype(), v.shape().to_vec(), v.data().to_vec()))).collect()
+    st.tensors()
+        .into_iter()
+        .map(|(n, v)| (n, (v.dtype(), v.shape().to_vec(), v.data().to_vec())))
+        .collect()
 }
 
 fn write_ckpt(path: &Path, t: &BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)>) {
-    let views: Vec<(String, TensorView<'_>)> =
-        t.iter().map(|(n, (d, s, b))| (n.clone(), TensorView::new(*d, s.clone(), b).unwrap())).collect();
+    let views: Vec<(String, TensorView<'_>)> = t
+        .iter()
+        .map(|(n, (d, s, b))| (n.clone(), TensorView::new(*d, s.clone(), b).unwrap()))
+        .collect();
     let data = safetensors::serialize(views, None).unwrap();
     std::fs::write(path, data).unwrap();
 }
 
-const SMALL: [&str; 8] = ["--s1-points", "64", "--s1-k", "8", "--s2-points", "32", "--s2-k", "8"];
+const SMALL: [&str; 8] = [
+    "--s1-points",
+    "64",
+    "--s1-k",
+    "8",
+    "--s2-points",
+    "32",
+    "--s2-k",
+    "8",
+];
 
 /// Converts `ckpt`; returns (exit code, stderr) and checks no output is left on failure.
 fn convert(dir: &Path, ckpt: &Path) -> (i32, String) {
     let out = dir.join("out.bpt");
     let _ = std::fs::remove_file(&out);
-    let o = bin().arg("convert").arg(ckpt).arg("-o").arg(&out).args(SMALL).output().unwrap();
+    let o = bin()
+        .arg("convert")
+        .arg(ckpt)
+        .arg("-o")
+        .arg(&out)
+        .args(SMALL)
+        .output()
+        .unwrap();
     let code = o.status.code().expect("exited by signal");
     if code != 0 {
         assert!(!out.exists(), "a failed conversion left {}", out.display());
-        let leftovers: Vec<_> = std::fs::read_dir(dir).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains("tmp")).collect();
+        let leftovers: Vec<_> = std::fs::read_dir(dir)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().contains("tmp"))
+            .collect();
         assert!(leftovers.is_empty(), "temporary files left behind");
     }
     (code, String::from_utf8_lossy(&o.stderr).into_owned())
 }
 
-fn expect_error(case: &str, mutate: impl FnOnce(&mut BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)>), needle: &str) {
+fn expect_error(
+    case: &str,
+    mutate: impl FnOnce(&mut BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)>),
+    needle: &str,
+) {
     let dir = tmpdir(case);
     let mut t = small_tensors();
     mutate(&mut t);
@@ -57,14 +86,25 @@ fn expect_error(case: &str, mutate: impl FnOnce(&mut BTreeMap<String, (Dtype, Ve
     write_ckpt(&ck, &t);
     let (code, err) = convert(&dir, &ck);
     assert_eq!(code, 1, "{case}: exit code, stderr: {err}");
-    assert!(err.contains(needle), "{case}: stderr does not name `{needle}`: {err}");
-    assert_eq!(err.trim().lines().count(), 1, "{case}: message is not one line: {err}");
+    assert!(
+        err.contains(needle),
+        "{case}: stderr does not name `{needle}`: {err}"
+    );
+    assert_eq!(
+        err.trim().lines().count(),
+        1,
+        "{case}: message is not one line: {err}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
 fn missing_tensor_is_named() {
-    expect_error("missing", |t| drop(t.remove("pt_last.sa1.v_conv.bias")), "pt_last.sa1.v_conv.bias");
+    expect_error(
+        "missing",
+        |t| drop(t.remove("pt_last.sa1.v_conv.bias")),
+        "pt_last.sa1.v_conv.bias",
+    );
 }
 
 #[test]
@@ -137,15 +177,38 @@ fn unused_tensors_are_warned_and_output_replaced_atomically() {
     let out = dir.join("out.bpt");
     std::fs::write(&out, b"old").unwrap();
     let ck = root().join("tests/fixtures/ckpt/small.safetensors");
-    let o = bin().arg("convert").arg(&ck).arg("-o").arg(&out).args(SMALL).output().unwrap();
+    let o = bin()
+        .arg("convert")
+        .arg(&ck)
+        .arg("-o")
+        .arg(&out)
+        .args(SMALL)
+        .output()
+        .unwrap();
     assert!(o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("warning") && err.contains("linear1.weight"), "{err}");
-    assert!(bpt_rt::Model::from_bytes(bpt_convert::blobfile::AlignedBytes::read(&out).unwrap().bytes()).is_ok());
+    assert!(
+        err.contains("warning") && err.contains("linear1.weight"),
+        "{err}"
+    );
+    assert!(bpt_rt::Model::from_bytes(
+        bpt_convert::blobfile::AlignedBytes::read(&out)
+            .unwrap()
+            .bytes()
+    )
+    .is_ok());
 
     // describe --json: one line per cloud with the path as given.
     let cloud = "tests/fixtures/clouds/small_uniform_256.npy";
-    let o = bin().current_dir(root()).arg("describe").arg(&out).arg(cloud).arg(cloud).arg("--json").output().unwrap();
+    let o = bin()
+        .current_dir(root())
+        .arg("describe")
+        .arg(&out)
+        .arg(cloud)
+        .arg(cloud)
+        .arg("--json")
+        .output()
+        .unwrap();
     assert!(o.status.success());
     let text = String::from_utf8_lossy(&o.stdout);
     let lines: Vec<&str> = text.lines().collect();
@@ -155,11 +218,22 @@ fn unused_tensors_are_warned_and_output_replaced_atomically() {
     assert_eq!(v["descriptor"].as_array().unwrap().len(), 80);
 
     // A cloud with too few points, a missing file: exit 1 with a message.
-    let o = bin().current_dir(root()).arg("describe").arg(&out).arg("tests/fixtures/clouds/nope.npy").output().unwrap();
+    let o = bin()
+        .current_dir(root())
+        .arg("describe")
+        .arg(&out)
+        .arg("tests/fixtures/clouds/nope.npy")
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(1));
     let short = dir.join("short.npy");
     bpt_convert::cloud::write_npy(&short, &[[0.0, 0.0, 0.0]; 10]).unwrap();
-    let o = bin().arg("describe").arg(&out).arg(&short).output().unwrap();
+    let o = bin()
+        .arg("describe")
+        .arg(&out)
+        .arg(&short)
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("needs at least 64"));
     let _ = std::fs::remove_dir_all(&dir);

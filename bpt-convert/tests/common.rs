@@ -14,29 +14,45 @@ pub fn root() -> PathBuf {
 
 /// Options of the small fixture configuration.
 pub fn small_opts(precision: Precision) -> Options {
-    Options { precision, s1_points: 64, s1_k: 8, s2_points: 32, s2_k: 8, ..Options::default() }
+    Options {
+        precision,
+        s1_points: 64,
+        s1_k: 8,
+        s2_points: 32,
+        s2_k: 8,
+        ..Options::default()
+    }
 }
 
 /// Options of the default configuration.
 pub fn default_opts(precision: Precision) -> Options {
-    Options { precision, ..Options::default() }
+    Options {
+        precision,
+        ..Options::default()
+    }
 }
 
 /// Converts a fixture checkpoint in memory.
 pub fn blob(ckpt: &str, opts: &Options) -> AlignedBytes {
-    let ck = Checkpoint::load(&root().join("tests/fixtures/ckpt").join(ckpt)).expect("fixture checkpoint");
+    let ck = Checkpoint::load(&root().join("tests/fixtures/ckpt").join(ckpt))
+        .expect("fixture checkpoint");
     AlignedBytes::new(&convert(&ck, opts).expect("conversion").blob)
 }
 
 /// Reads a fixture cloud.
 pub fn cloud(rel: &str) -> Vec<[f32; 3]> {
-    bpt_convert::cloud::read_cloud(&root().join(rel), bpt_convert::cloud::CloudFormat::Auto).expect("fixture cloud")
+    bpt_convert::cloud::read_cloud(&root().join(rel), bpt_convert::cloud::CloudFormat::Auto)
+        .expect("fixture cloud")
 }
 
 /// Relative L2 error of `a` against `b`.
 pub fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
     assert_eq!(a.len(), b.len());
-    let num: f64 = a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum();
+    let num: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+        .sum();
     let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
     (num / den.max(1e-30)).sqrt()
 }
@@ -45,18 +61,26 @@ pub fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
 pub fn describe(model: &bpt_rt::Model<'_>, points: &[[f32; 3]]) -> Vec<f32> {
     let mut arena = vec![0u8; model.arena_bytes(points.len())];
     let mut out = vec![0f32; model.d_out()];
-    model.describe(points, &mut arena, &mut out).expect("describe");
+    model
+        .describe(points, &mut arena, &mut out)
+        .expect("describe");
     out
 }
 
 /// Golden descriptors `(cloud path, descriptor)` of a `.jsonl` fixture.
 pub fn golden(name: &str) -> Vec<(String, Vec<f32>)> {
-    let text = std::fs::read_to_string(root().join("tests/fixtures/golden").join(name)).expect("golden file");
+    let text = std::fs::read_to_string(root().join("tests/fixtures/golden").join(name))
+        .expect("golden file");
     text.lines()
         .filter(|l| !l.trim().is_empty())
         .map(|l| {
             let v: serde_json::Value = serde_json::from_str(l).expect("json");
-            let d = v["descriptor"].as_array().expect("descriptor").iter().map(|x| x.as_f64().unwrap() as f32).collect();
+            let d = v["descriptor"]
+                .as_array()
+                .expect("descriptor")
+                .iter()
+                .map(|x| x.as_f64().unwrap() as f32)
+                .collect();
             (v["cloud"].as_str().unwrap().to_string(), d)
         })
         .collect()

@@ -21,10 +21,16 @@ fn check(ckpt: &str, golden_file: &str, opts: bpt_convert::convert::Options) {
         let points = cloud(&path);
         let got = describe(&model, &points);
         let err = rel_l2(&got, &want);
-        assert!(err <= GOLDEN_TOL, "{ckpt} {path}: rel L2 {err:e} against the NumPy reference");
+        assert!(
+            err <= GOLDEN_TOL,
+            "{ckpt} {path}: rel L2 {err:e} against the NumPy reference"
+        );
         let r = reference::describe(model.blob(), &points);
         let err_ref = rel_l2(&got, &r);
-        assert!(err_ref <= REFERENCE_TOL, "{ckpt} {path}: rel L2 {err_ref:e} against the float reference");
+        assert!(
+            err_ref <= REFERENCE_TOL,
+            "{ckpt} {path}: rel L2 {err_ref:e} against the float reference"
+        );
         // Descriptors must not be trivially equal across clouds (a dead model would pass otherwise).
         assert!(want.iter().any(|v| *v != want[0]));
     }
@@ -32,39 +38,75 @@ fn check(ckpt: &str, golden_file: &str, opts: bpt_convert::convert::Options) {
 
 #[test]
 fn small_binary() {
-    check("small.safetensors", "small.binary.jsonl", small_opts(Precision::Binary));
+    check(
+        "small.safetensors",
+        "small.binary.jsonl",
+        small_opts(Precision::Binary),
+    );
 }
 
 #[test]
 fn small_fp() {
-    check("small.safetensors", "small.fp.jsonl", small_opts(Precision::Fp));
+    check(
+        "small.safetensors",
+        "small.fp.jsonl",
+        small_opts(Precision::Fp),
+    );
 }
 
 #[test]
 fn small_bf16_binary() {
-    check("small_bf16.safetensors", "small_bf16.binary.jsonl", small_opts(Precision::Binary));
+    check(
+        "small_bf16.safetensors",
+        "small_bf16.binary.jsonl",
+        small_opts(Precision::Binary),
+    );
 }
 
 #[test]
 fn small_f64_binary() {
-    check("small_f64.safetensors", "small_f64.binary.jsonl", small_opts(Precision::Binary));
+    check(
+        "small_f64.safetensors",
+        "small_f64.binary.jsonl",
+        small_opts(Precision::Binary),
+    );
 }
 
 #[test]
 fn default_binary() {
-    check("default.safetensors", "default.binary.jsonl", default_opts(Precision::Binary));
+    check(
+        "default.safetensors",
+        "default.binary.jsonl",
+        default_opts(Precision::Binary),
+    );
 }
 
 #[test]
 fn default_fp() {
-    check("default.safetensors", "default.fp.jsonl", default_opts(Precision::Fp));
+    check(
+        "default.safetensors",
+        "default.fp.jsonl",
+        default_opts(Precision::Fp),
+    );
 }
 
 #[test]
 fn different_clouds_give_different_descriptors() {
     let bytes = blob("small.safetensors", &small_opts(Precision::Binary));
     let model = bpt_rt::Model::from_bytes(bytes.bytes()).unwrap();
-    let a = describe(&model, &cloud("tests/fixtures/clouds/small_uniform_256.npy"));
+    let a = describe(
+        &model,
+        &cloud("tests/fixtures/clouds/small_uniform_256.npy"),
+    );
     let b = describe(&model, &cloud("tests/fixtures/clouds/small_scene_256.npy"));
-    assert!(rel_l2(&a, &b) > 0.05, "descriptors of different clouds nearly equal");
+    assert!(
+        rel_l2(&a, &b) > 0.05,
+        "descriptors of different clouds nearly equal"
+    );
+}
+
+/// A checkpoint calibrated for the fp network (softmax rows not one-hot).
+#[test]
+fn small_fp_calibrated() {
+    check("small_fp.safetensors", "small_fp.fp.jsonl", small_opts(Precision::Fp));
 }
