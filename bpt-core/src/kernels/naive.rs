@@ -45,3 +45,8 @@ pub fn gemm(
         }
     }
 }
+
+/// Number of set bits among the first `nbits` bits.
+pub fn popcount(x: &[u32], nbits: usize) -> u32 {
+    (0..nbits).filter(|&i| bits::get(x, i)).count() as u32
+}

@@ -1,0 +1,685 @@
+//! x86_64 paths: POPCNT (the scalar kernels compiled with the `popcnt`
+//! feature) and AVX2 (nibble-table `vpshufb` popcount, register-blocked f32).
+//!
+//! Availability: with `std`, `is_x86_feature_detected!` once (cached by
+//! [`best`]); without `std`, `cfg(target_feature)` at compile time. The
+//! [`Kernels`] sets of this module are only handed out after that check, so
+//! their safe entry points may call the `#[target_feature]` code.
+//!
+//! Every raw-pointer access is bounded by the normalised lengths of
+//! [`bin_args`] / [`GemmShape`]; the `// SAFETY:` comments say which.
+#![deny(unsafe_op_in_unsafe_fn)]
+
+use core::arch::x86_64::*;
+
+use super::{bias_at, bias_rows, bin_args, scalar, GemmShape, Kernels, Path};
+
+// ---------------------------------------------------------------------------
+// Detection and dispatch
+
+fn has_popcnt() -> bool {
+    #[cfg(feature = "std")]
+    {
+        std::arch::is_x86_feature_detected!("popcnt")
+    }
+    #[cfg(not(feature = "std"))]
+    {
+        cfg!(target_feature = "popcnt")
+    }
+}
+
+fn has_avx2() -> bool {
+    #[cfg(feature = "std")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(feature = "std"))]
+    {
+        cfg!(target_feature = "avx2")
+    }
+}
+
+const POPCNT: Kernels = Kernels {
+    path: Path::Popcnt,
+    xor_dots: popcnt_xor_dots,
+    and_dots: popcnt_and_dots,
+    popcount: popcnt_popcount,
+    gemm_f32: scalar::gemm_f32,
+};
+
+const AVX2: Kernels = Kernels {
+    path: Path::Avx2,
+    xor_dots: avx2_xor_dots,
+    and_dots: avx2_and_dots,
+    popcount: avx2_popcount,
+    gemm_f32: avx2_gemm_f32,
+};
+
+/// The POPCNT set, if the CPU has POPCNT.
+pub(super) fn popcnt_kernels() -> Option<Kernels> {
+    has_popcnt().then_some(POPCNT)
+}
+
+/// The AVX2 set, if the CPU has AVX2 (and so AVX).
+pub(super) fn avx2_kernels() -> Option<Kernels> {
+    has_avx2().then_some(AVX2)
+}
+
+/// The best set for this CPU. With `std` the detection runs once and the
+/// choice is cached.
+#[inline]
+pub(super) fn best() -> Kernels {
+    #[cfg(feature = "std")]
+    {
+        use core::sync::atomic::{AtomicU8, Ordering};
+        static CHOICE: AtomicU8 = AtomicU8::new(0);
+        let mut c = CHOICE.load(Ordering::Relaxed);
+        if c == 0 {
+            c = if has_avx2() {
+                3
+            } else if has_popcnt() {
+                2
+            } else {
+                1
+            };
+            CHOICE.store(c, Ordering::Relaxed);
+        }
+        match c {
+            3 => AVX2,
+            2 => POPCNT,
+            _ => scalar::KERNELS,
+        }
+    }
+    #[cfg(not(feature = "std"))]
+    {
+        if cfg!(target_feature = "avx2") {
+            AVX2
+        } else if cfg!(target_feature = "popcnt") {
+            POPCNT
+        } else {
+            scalar::KERNELS
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// POPCNT: the portable code, compiled so `count_ones` is one instruction.
+
+#[target_feature(enable = "popcnt")]
+fn popcnt_xor_dots_tf(x: &[u32], w: &[u32], stride: usize, nbits: usize, out: &mut [i32]) {
+    scalar::xor_dots_impl(x, w, stride, nbits, out)
+}
+
+#[target_feature(enable = "popcnt")]
+fn popcnt_and_dots_tf(x: &[u32], w: &[u32], stride: usize, out: &mut [i32]) {
+    scalar::and_dots_impl(x, w, stride, out)
+}
+
+#[target_feature(enable = "popcnt")]
+fn popcnt_popcount_tf(x: &[u32]) -> u32 {
+    scalar::popcount_impl(x)
+}
+
+fn popcnt_xor_dots(x: &[u32], w: &[u32], stride: usize, nbits: usize, out: &mut [i32]) {
+    // SAFETY: reachable only through `POPCNT`, handed out after `has_popcnt()`.
+    unsafe { popcnt_xor_dots_tf(x, w, stride, nbits, out) }
+}
+
+fn popcnt_and_dots(x: &[u32], w: &[u32], stride: usize, out: &mut [i32]) {
+    // SAFETY: reachable only through `POPCNT`, handed out after `has_popcnt()`.
+    unsafe { popcnt_and_dots_tf(x, w, stride, out) }
+}
+
+fn popcnt_popcount(x: &[u32]) -> u32 {
+    // SAFETY: reachable only through `POPCNT`, handed out after `has_popcnt()`.
+    unsafe { popcnt_popcount_tf(x) }
+}
+
+// ---------------------------------------------------------------------------
+// AVX2 binary kernels
+
+fn avx2_xor_dots(x: &[u32], w: &[u32], stride: usize, nbits: usize, out: &mut [i32]) {
+    let (x, w, out) = bin_args(x, w, stride, out);
+    // SAFETY: reachable only through `AVX2`, handed out after `has_avx2()`;
+    // the lengths are those of `bin_args` (x.len() <= stride, w holds
+    // out.len() rows of `stride` words).
+    unsafe { dots::<true>(x, w, stride, nbits as i32, out) }
+}
+
+fn avx2_and_dots(x: &[u32], w: &[u32], stride: usize, out: &mut [i32]) {
+    let (x, w, out) = bin_args(x, w, stride, out);
+    // SAFETY: as in `avx2_xor_dots`.
+    unsafe {
+        let px = popcount_avx2(x) as i32;
+        dots::<false>(x, w, stride, px, out)
+    }
+}
+
+fn avx2_popcount(x: &[u32]) -> u32 {
+    // SAFETY: reachable only through `AVX2`, handed out after `has_avx2()`.
+    unsafe { popcount_avx2(x) }
+}
+
+/// Full vectors per byte-counter chunk: 31 * 8 <= 255.
+const CHUNK_VECS: usize = 31;
+
+/// Per-byte popcounts (each <= 8) by two 16-entry nibble lookups.
+#[inline]
+#[target_feature(enable = "avx2")]
+fn pc_bytes(v: __m256i) -> __m256i {
+    let lut = _mm256_setr_epi8(
+        0, 1, 1, 2, 1, 2, 2, 3, 1, 2, 2, 3, 2, 3, 3, 4, //
+        0, 1, 1, 2, 1, 2, 2, 3, 1, 2, 2, 3, 2, 3, 3, 4,
+    );
+    let m = _mm256_set1_epi8(0x0f);
+    let lo = _mm256_and_si256(v, m);
+    let hi = _mm256_and_si256(_mm256_srli_epi16::<4>(v), m);
+    _mm256_add_epi8(_mm256_shuffle_epi8(lut, lo), _mm256_shuffle_epi8(lut, hi))
+}
+
+#[inline]
+#[target_feature(enable = "avx2")]
+fn opv<const XOR: bool>(a: __m256i, b: __m256i) -> __m256i {
+    if XOR {
+        _mm256_xor_si256(a, b)
+    } else {
+        _mm256_and_si256(a, b)
+    }
+}
+
+/// Unaligned load of 8 words.
+///
+/// # Safety
+/// AVX2 is available and `p .. p + 8` is readable.
+#[inline]
+#[target_feature(enable = "avx2")]
+unsafe fn ld(p: *const u32) -> __m256i {
+    // SAFETY: the caller guarantees 8 readable words.
+    unsafe { _mm256_loadu_si256(p.cast()) }
+}
+
+/// Masked load: lanes off in `m` read nothing and are 0.
+///
+/// # Safety
+/// AVX2 is available and every word enabled in `m` is readable.
+#[inline]
+#[target_feature(enable = "avx2")]
+unsafe fn ld_mask(p: *const u32, m: __m256i) -> __m256i {
+    // SAFETY: `vpmaskmovd` does not touch (or fault on) disabled lanes.
+    unsafe { _mm256_maskload_epi32(p.cast(), m) }
+}
+
+/// Lanes `0 .. t` on.
+#[inline]
+#[target_feature(enable = "avx2")]
+fn tail_mask(t: usize) -> __m256i {
+    _mm256_cmpgt_epi32(
+        _mm256_set1_epi32(t as i32),
+        _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+    )
+}
+
+/// Four qword-lane count vectors to the four totals `[A, B, C, D]`.
+#[inline]
+#[target_feature(enable = "avx2")]
+fn merge4(q: [__m256i; 4]) -> __m128i {
+    let ab = _mm256_or_si256(q[0], _mm256_slli_epi64::<32>(q[1]));
+    let cd = _mm256_or_si256(q[2], _mm256_slli_epi64::<32>(q[3]));
+    let s = _mm256_add_epi32(_mm256_unpacklo_epi64(ab, cd), _mm256_unpackhi_epi64(ab, cd));
+    _mm_add_epi32(_mm256_castsi256_si128(s), _mm256_extracti128_si256::<1>(s))
+}
+
+#[inline]
+#[target_feature(enable = "avx2")]
+fn hsum64(q: __m256i) -> u32 {
+    let s = _mm_add_epi64(_mm256_castsi256_si128(q), _mm256_extracti128_si256::<1>(q));
+    (_mm_cvtsi128_si64(s) as u64).wrapping_add(_mm_extract_epi64::<1>(s) as u64) as u32
+}
+
+#[inline(always)]
+fn finish1<const XOR: bool>(pc: u32, c: i32) -> i32 {
+    let two = (pc as i32).wrapping_mul(2);
+    if XOR {
+        c.wrapping_sub(two)
+    } else {
+        two.wrapping_sub(c)
+    }
+}
+
+#[inline]
+#[target_feature(enable = "avx2")]
+fn finish4<const XOR: bool>(v: __m128i, c: i32) -> __m128i {
+    let two = _mm_slli_epi32::<1>(v);
+    if XOR {
+        _mm_sub_epi32(_mm_set1_epi32(c), two)
+    } else {
+        _mm_sub_epi32(two, _mm_set1_epi32(c))
+    }
+}
+
+#[inline]
+#[target_feature(enable = "avx2")]
+fn finish8<const XOR: bool>(v: __m256i, c: i32) -> __m256i {
+    let two = _mm256_slli_epi32::<1>(v);
+    if XOR {
+        _mm256_sub_epi32(_mm256_set1_epi32(c), two)
+    } else {
+        _mm256_sub_epi32(two, _mm256_set1_epi32(c))
+    }
+}
+
+/// `out[o] = finish(popcount(op(x, w_o)))`; `c` is `nbits` (XOR) or
+/// `popcount(x)` (AND).
+///
+/// # Safety
+/// AVX2 is available; `x.len() <= stride`, `w.len() >= out.len() * stride`
+/// (as returned by [`bin_args`]).
+#[target_feature(enable = "avx2")]
+unsafe fn dots<const XOR: bool>(x: &[u32], w: &[u32], stride: usize, c: i32, out: &mut [i32]) {
+    let k = x.len();
+    let n = out.len();
+    if k == 0 {
+        out.fill(finish1::<XOR>(0, c));
+        return;
+    }
+    let mut o = 0;
+    if k == stride {
+        // SAFETY: forwarded contract, with k == stride.
+        o = unsafe {
+            match k {
+                1 => packed1::<XOR>(x, w, c, out),
+                2 => packed2::<XOR>(x, w, c, out),
+                4 => packed4::<XOR>(x, w, c, out),
+                _ => 0,
+            }
+        };
+    }
+    let full = k / 8 * 8;
+    let mask = tail_mask(k - full);
+    let zero = _mm256_setzero_si256();
+    let xp = x.as_ptr();
+    let op = out.as_mut_ptr();
+    while o + 4 <= n {
+        // SAFETY: rows o .. o + 4 start inside `w` ((o + 3) * stride <
+        // n * stride <= w.len()).
+        let r = unsafe {
+            let r0 = w.as_ptr().add(o * stride);
+            [r0, r0.add(stride), r0.add(2 * stride), r0.add(3 * stride)]
+        };
+        let mut q = [zero; 4];
+        let mut j = 0;
+        while j < full {
+            let end = full.min(j + 8 * CHUNK_VECS);
+            let mut b = [zero; 4];
+            while j < end {
+                // SAFETY: j + 8 <= full <= k <= stride: inside `x` and every row.
+                unsafe {
+                    let xv = ld(xp.add(j));
+                    for (bi, ri) in b.iter_mut().zip(r) {
+                        *bi = _mm256_add_epi8(*bi, pc_bytes(opv::<XOR>(xv, ld(ri.add(j)))));
+                    }
+                }
+                j += 8;
+            }
+            for (qi, bi) in q.iter_mut().zip(b) {
+                *qi = _mm256_add_epi64(*qi, _mm256_sad_epu8(bi, zero));
+            }
+        }
+        if j < k {
+            // SAFETY: the mask enables words j .. k only, inside `x` and the rows.
+            unsafe {
+                let xv = ld_mask(xp.add(j), mask);
+                for (qi, ri) in q.iter_mut().zip(r) {
+                    let v = opv::<XOR>(xv, ld_mask(ri.add(j), mask));
+                    *qi = _mm256_add_epi64(*qi, _mm256_sad_epu8(pc_bytes(v), zero));
+                }
+            }
+        }
+        let v = finish4::<XOR>(merge4(q), c);
+        // SAFETY: o + 4 <= n = out.len().
+        unsafe { _mm_storeu_si128(op.add(o).cast(), v) };
+        o += 4;
+    }
+    while o < n {
+        // SAFETY: row o starts inside `w` (o * stride < n * stride <= w.len()).
+        let ri = unsafe { w.as_ptr().add(o * stride) };
+        let mut q = zero;
+        let mut j = 0;
+        while j < full {
+            let end = full.min(j + 8 * CHUNK_VECS);
+            let mut b = zero;
+            while j < end {
+                // SAFETY: j + 8 <= full <= k <= stride.
+                unsafe {
+                    let v = opv::<XOR>(ld(xp.add(j)), ld(ri.add(j)));
+                    b = _mm256_add_epi8(b, pc_bytes(v));
+                }
+                j += 8;
+            }
+            q = _mm256_add_epi64(q, _mm256_sad_epu8(b, zero));
+        }
+        if j < k {
+            // SAFETY: the mask enables words j .. k only.
+            unsafe {
+                let v = opv::<XOR>(ld_mask(xp.add(j), mask), ld_mask(ri.add(j), mask));
+                q = _mm256_add_epi64(q, _mm256_sad_epu8(pc_bytes(v), zero));
+            }
+        }
+        out[o] = finish1::<XOR>(hsum64(q), c);
+        o += 1;
+    }
+}
+
+/// Stride 1: eight outputs per vector. Returns the outputs done (a multiple
+/// of 8); the caller finishes the rest.
+///
+/// # Safety
+/// AVX2; `x.len() == 1`, `w.len() >= out.len()`.
+#[target_feature(enable = "avx2")]
+unsafe fn packed1<const XOR: bool>(x: &[u32], w: &[u32], c: i32, out: &mut [i32]) -> usize {
+    let n = out.len();
+    let xr = _mm256_set1_epi32(x[0] as i32);
+    let ones8 = _mm256_set1_epi8(1);
+    let ones16 = _mm256_set1_epi16(1);
+    let mut o = 0;
+    while o + 8 <= n {
+        // SAFETY: words o .. o + 8 <= n <= w.len(); outputs o .. o + 8 <= n.
+        unsafe {
+            let b = pc_bytes(opv::<XOR>(xr, ld(w.as_ptr().add(o))));
+            let d = _mm256_madd_epi16(_mm256_maddubs_epi16(b, ones8), ones16);
+            _mm256_storeu_si256(out.as_mut_ptr().add(o).cast(), finish8::<XOR>(d, c));
+        }
+        o += 8;
+    }
+    o
+}
+
+/// Stride 2: four outputs per vector, `vpsadbw` gives each one's count.
+///
+/// # Safety
+/// AVX2; `x.len() == 2`, `w.len() >= 2 * out.len()`.
+#[target_feature(enable = "avx2")]
+unsafe fn packed2<const XOR: bool>(x: &[u32], w: &[u32], c: i32, out: &mut [i32]) -> usize {
+    let n = out.len();
+    let xr = _mm256_set1_epi64x((u64::from(x[0]) | (u64::from(x[1]) << 32)) as i64);
+    let idx = _mm256_setr_epi32(0, 2, 4, 6, 1, 3, 5, 7);
+    let zero = _mm256_setzero_si256();
+    let mut o = 0;
+    while o + 8 <= n {
+        // SAFETY: words 2o .. 2o + 16 <= 2n <= w.len(); outputs o .. o + 8 <= n.
+        unsafe {
+            let p = w.as_ptr().add(2 * o);
+            let a = _mm256_sad_epu8(pc_bytes(opv::<XOR>(xr, ld(p))), zero);
+            let b = _mm256_sad_epu8(pc_bytes(opv::<XOR>(xr, ld(p.add(8)))), zero);
+            let t = _mm256_or_si256(a, _mm256_slli_epi64::<32>(b));
+            let v = _mm256_permutevar8x32_epi32(t, idx);
+            _mm256_storeu_si256(out.as_mut_ptr().add(o).cast(), finish8::<XOR>(v, c));
+        }
+        o += 8;
+    }
+    o
+}
+
+/// Stride 4: two outputs per vector.
+///
+/// # Safety
+/// AVX2; `x.len() == 4`, `w.len() >= 4 * out.len()`.
+#[target_feature(enable = "avx2")]
+unsafe fn packed4<const XOR: bool>(x: &[u32], w: &[u32], c: i32, out: &mut [i32]) -> usize {
+    let n = out.len();
+    // SAFETY: x has 4 words.
+    let xr = _mm256_broadcastsi128_si256(unsafe { _mm_loadu_si128(x.as_ptr().cast()) });
+    let idx = _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7);
+    let zero = _mm256_setzero_si256();
+    let mut o = 0;
+    while o + 8 <= n {
+        // SAFETY: words 4o .. 4o + 32 <= 4n <= w.len(); outputs o .. o + 8 <= n.
+        unsafe {
+            let p = w.as_ptr().add(4 * o);
+            let s0 = _mm256_sad_epu8(pc_bytes(opv::<XOR>(xr, ld(p))), zero);
+            let s1 = _mm256_sad_epu8(pc_bytes(opv::<XOR>(xr, ld(p.add(8)))), zero);
+            let s2 = _mm256_sad_epu8(pc_bytes(opv::<XOR>(xr, ld(p.add(16)))), zero);
+            let s3 = _mm256_sad_epu8(pc_bytes(opv::<XOR>(xr, ld(p.add(24)))), zero);
+            let t01 = _mm256_or_si256(s0, _mm256_slli_epi64::<32>(s1));
+            let t23 = _mm256_or_si256(s2, _mm256_slli_epi64::<32>(s3));
+            let s = _mm256_add_epi32(
+                _mm256_unpacklo_epi64(t01, t23),
+                _mm256_unpackhi_epi64(t01, t23),
+            );
+            let v = _mm256_permutevar8x32_epi32(s, idx);
+            _mm256_storeu_si256(out.as_mut_ptr().add(o).cast(), finish8::<XOR>(v, c));
+        }
+        o += 8;
+    }
+    o
+}
+
+/// Popcount of a whole row, 4 vectors per step (also the peak loop of the
+/// benchmarks).
+///
+/// # Safety
+/// AVX2 is available.
+#[target_feature(enable = "avx2")]
+unsafe fn popcount_avx2(x: &[u32]) -> u32 {
+    let n = x.len();
+    let p = x.as_ptr();
+    let zero = _mm256_setzero_si256();
+    let mut acc = zero;
+    let mut j = 0;
+    while j + 32 <= n {
+        // 7 steps of 4 vectors: bytes <= 7 * 32 = 224.
+        let end = (n / 32 * 32).min(j + 7 * 32);
+        let mut b = zero;
+        while j < end {
+            // SAFETY: j + 32 <= end <= n.
+            unsafe {
+                let a = _mm256_add_epi8(pc_bytes(ld(p.add(j))), pc_bytes(ld(p.add(j + 8))));
+                let c = _mm256_add_epi8(pc_bytes(ld(p.add(j + 16))), pc_bytes(ld(p.add(j + 24))));
+                b = _mm256_add_epi8(b, _mm256_add_epi8(a, c));
+            }
+            j += 32;
+        }
+        acc = _mm256_add_epi64(acc, _mm256_sad_epu8(b, zero));
+    }
+    while j + 8 <= n {
+        // SAFETY: j + 8 <= n.
+        let v = unsafe { ld(p.add(j)) };
+        acc = _mm256_add_epi64(acc, _mm256_sad_epu8(pc_bytes(v), zero));
+        j += 8;
+    }
+    let mut total = hsum64(acc);
+    for &v in &x[j..] {
+        total += v.count_ones();
+    }
+    total
+}
+
+// ---------------------------------------------------------------------------
+// AVX2 f32 GEMM: lanes across outputs, mul then add (no FMA), ascending i.
+
+fn avx2_gemm_f32(
+    x: &[f32],
+    rows: usize,
+    c_in: usize,
+    w: &[f32],
+    c_out: usize,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+) {
+    let Some(s) = GemmShape::new(x.len(), rows, c_in, w.len(), c_out, out.len()) else {
+        return;
+    };
+    bias_rows(out, s.rows_x, s.rows_out, c_out, bias);
+    let g = Gemm {
+        x: x.as_ptr(),
+        xs: c_in,
+        rows: s.rows_x,
+        k: s.k,
+        w: w.as_ptr(),
+        n: c_out,
+        bias,
+        out: out.as_mut_ptr(),
+    };
+    // SAFETY: reachable only through `AVX2`, handed out after `has_avx2()`.
+    // `GemmShape` guarantees x.len() >= rows_x * c_in, w.len() >= k * c_out,
+    // out.len() >= rows_x * c_out, which is the contract of `Gemm`.
+    unsafe { gemm_avx2(&g) }
+}
+
+/// A GEMM with its lengths checked: `x` holds `rows` rows of `xs >= k`
+/// floats, `w` holds `k` rows of `n` floats, `out` `rows` rows of `n`.
+struct Gemm<'b> {
+    x: *const f32,
+    xs: usize,
+    rows: usize,
+    k: usize,
+    w: *const f32,
+    n: usize,
+    bias: Option<&'b [f32]>,
+    out: *mut f32,
+}
+
+/// Bias lanes `o .. o + 8` (0 where absent).
+#[inline]
+#[target_feature(enable = "avx2")]
+fn bias8(bias: Option<&[f32]>, o: usize) -> __m256 {
+    match bias {
+        // SAFETY: o + 8 <= b.len().
+        Some(b) if o + 8 <= b.len() => unsafe { _mm256_loadu_ps(b.as_ptr().add(o)) },
+        _ => {
+            let mut t = [0f32; 8];
+            for (l, v) in t.iter_mut().enumerate() {
+                *v = bias_at(bias, o + l);
+            }
+            // SAFETY: `t` has 8 floats.
+            unsafe { _mm256_loadu_ps(t.as_ptr()) }
+        }
+    }
+}
+
+/// The `R x 8V` tile at rows `r0 ..`, columns `o0 ..`.
+///
+/// # Safety
+/// AVX2; `g` as documented; `r0 + R <= g.rows`, `o0 + 8 V <= g.n`.
+#[inline]
+#[target_feature(enable = "avx2")]
+unsafe fn tile<const R: usize, const V: usize>(g: &Gemm<'_>, r0: usize, o0: usize) {
+    let mut acc = [[_mm256_setzero_ps(); V]; R];
+    for v in 0..V {
+        let b = bias8(g.bias, o0 + 8 * v);
+        for a in acc.iter_mut() {
+            a[v] = b;
+        }
+    }
+    // SAFETY: row r0 + r < rows of x, column i < k <= xs; weight row i < k,
+    // columns o0 .. o0 + 8V <= n; output rows r0 + r < rows.
+    unsafe {
+        let xp = g.x.add(r0 * g.xs);
+        for i in 0..g.k {
+            let wr = g.w.add(i * g.n + o0);
+            let mut wv = [_mm256_setzero_ps(); V];
+            for (v, wvv) in wv.iter_mut().enumerate() {
+                *wvv = _mm256_loadu_ps(wr.add(8 * v));
+            }
+            for (r, a) in acc.iter_mut().enumerate() {
+                let xb = _mm256_set1_ps(*xp.add(r * g.xs + i));
+                for (av, &wvv) in a.iter_mut().zip(&wv) {
+                    *av = _mm256_add_ps(*av, _mm256_mul_ps(xb, wvv));
+                }
+            }
+        }
+        for (r, a) in acc.iter().enumerate() {
+            let orow = g.out.add((r0 + r) * g.n + o0);
+            for (v, &av) in a.iter().enumerate() {
+                _mm256_storeu_ps(orow.add(8 * v), av);
+            }
+        }
+    }
+}
+
+/// The `R x t` tile (t < 8 columns) at rows `r0 ..`, columns `o0 .. o0 + t`.
+///
+/// # Safety
+/// AVX2; `g` as documented; `r0 + R <= g.rows`, `o0 + t == g.n`, `t < 8`.
+#[inline]
+#[target_feature(enable = "avx2")]
+unsafe fn tile_tail<const R: usize>(g: &Gemm<'_>, r0: usize, o0: usize, t: usize) {
+    let m = tail_mask(t);
+    let b = bias8(g.bias, o0);
+    let mut acc = [b; R];
+    // SAFETY: as in `tile`, with the weight and output columns o0 .. o0 + t
+    // (the mask disables the rest: masked lanes are not accessed).
+    unsafe {
+        let xp = g.x.add(r0 * g.xs);
+        for i in 0..g.k {
+            let wv = _mm256_maskload_ps(g.w.add(i * g.n + o0), m);
+            for (r, a) in acc.iter_mut().enumerate() {
+                let xb = _mm256_set1_ps(*xp.add(r * g.xs + i));
+                *a = _mm256_add_ps(*a, _mm256_mul_ps(xb, wv));
+            }
+        }
+        for (r, &a) in acc.iter().enumerate() {
+            _mm256_maskstore_ps(g.out.add((r0 + r) * g.n + o0), m, a);
+        }
+    }
+}
+
+/// All row blocks of one column panel of `8V` columns at `o0`.
+///
+/// # Safety
+/// As [`tile`] without the row condition.
+#[inline]
+#[target_feature(enable = "avx2")]
+unsafe fn panel<const V: usize>(g: &Gemm<'_>, o0: usize) {
+    let mut r = 0;
+    // SAFETY: every call has r + R <= g.rows.
+    unsafe {
+        while r + 4 <= g.rows {
+            tile::<4, V>(g, r, o0);
+            r += 4;
+        }
+        match g.rows - r {
+            3 => tile::<3, V>(g, r, o0),
+            2 => tile::<2, V>(g, r, o0),
+            1 => tile::<1, V>(g, r, o0),
+            _ => {}
+        }
+    }
+}
+
+/// # Safety
+/// AVX2; `g` as documented.
+#[target_feature(enable = "avx2")]
+unsafe fn gemm_avx2(g: &Gemm<'_>) {
+    let n = g.n;
+    let mut o = 0;
+    // SAFETY: each panel / tile stays within columns 0 .. n and rows 0 .. rows.
+    unsafe {
+        if g.rows == 1 {
+            while o + 64 <= n {
+                tile::<1, 8>(g, 0, o);
+                o += 64;
+            }
+        }
+        while o + 16 <= n {
+            panel::<2>(g, o);
+            o += 16;
+        }
+        if o + 8 <= n {
+            panel::<1>(g, o);
+            o += 8;
+        }
+        if o < n {
+            let t = n - o;
+            let mut r = 0;
+            while r + 4 <= g.rows {
+                tile_tail::<4>(g, r, o, t);
+                r += 4;
+            }
+            while r < g.rows {
+                tile_tail::<1>(g, r, o, t);
+                r += 1;
+            }
+        }
+    }
+}
