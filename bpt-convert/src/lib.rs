@@ -3,6 +3,7 @@
 //! Converts trained PCT/BPT checkpoints (safetensors) into model blobs and
 //! runs them: `convert`, `describe`, and the float references the tests
 //! compare the runtime against.
+pub mod bench;
 pub mod blobfile;
 pub mod checkpoint;
 pub mod cloud;

@@ -80,6 +80,28 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// End-to-end latency per descriptor and per stage, single thread.
+    Bench {
+        /// Model blob.
+        model: PathBuf,
+        /// Cloud to describe (default: a deterministic synthetic cloud of --points points).
+        cloud: Option<PathBuf>,
+        /// Points per cloud (with CLOUD: its first N points).
+        #[arg(long)]
+        points: Option<usize>,
+        /// Timed runs.
+        #[arg(long, default_value_t = 10)]
+        runs: usize,
+        /// Untimed warm-up runs.
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+        /// Read a .bin CLOUD as a KITTI scan.
+        #[arg(long)]
+        kitti: bool,
+    },
     /// Print the descriptor of each cloud.
     Describe {
         /// Model blob.
@@ -147,6 +169,42 @@ fn run(cli: Cli) -> Result<()> {
                 act_threshold,
             };
             cmd_convert(&input, &output, &opts)
+        }
+        Cmd::Bench {
+            model,
+            cloud,
+            points,
+            runs,
+            warmup,
+            json,
+            kitti,
+        } => {
+            let bytes = load_model(&model)?;
+            let m = Model::from_bytes(bytes.bytes()).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let pts = match (&cloud, points) {
+                (Some(c), n) => {
+                    let mut p = read_cloud(c, kitti)?;
+                    if let Some(n) = n {
+                        if n > p.len() {
+                            bail!(
+                                "--points {n} exceeds the {} points of {}",
+                                p.len(),
+                                c.display()
+                            );
+                        }
+                        p.truncate(n);
+                    }
+                    p
+                }
+                (None, n) => bpt_convert::bench::synthetic_cloud(n.unwrap_or(4096)),
+            };
+            let r = bpt_convert::bench::bench(&m, &pts, runs, warmup)?;
+            if json {
+                println!("{r}");
+            } else {
+                bpt_convert::bench::print_text(&r);
+            }
+            Ok(())
         }
         Cmd::Report {
             model,
