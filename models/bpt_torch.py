@@ -1,0 +1,441 @@
+"""PyTorch BPT (the network of /work/shared/spec/MODEL.md), trainable.
+
+State-dict names are those of MODEL.md (the common PCT implementation):
+``conv1, bn1, conv2, bn2, gather_local_{0,1}.{conv1,bn1,conv2,bn2},
+pt_last.{conv1,bn1,conv2,bn2}, pt_last.sa{i}.{q_conv,k_conv,v_conv,trans_conv,
+after_norm}, conv_fuse.0, conv_fuse.1`` and an optional ``head``. Convs are
+``nn.Conv1d`` (weights ``[out, in, 1]``); ``k_conv`` shares ``q_conv``'s weight.
+
+``binary=True`` binarizes the transformer module exactly as MODEL.md says
+(weights ``alpha * sign(W - mean W)``, inputs ``beta * sign(x)`` or
+``beta * H(x >= act_threshold)`` with ``beta = mean |x|`` over the layer input
+of the forward pass, per cloud), with straight-through estimators in training:
+
+* weights: identity gradient to the latent weight where ``|W - mu| <= 1``;
+* ``sign``: gradient passed where ``|x| <= 1``;
+* ``H(x >= t)``: gradient passed where ``0 <= x <= 1`` (the clip range).
+
+``alpha`` and ``beta`` carry their own (exact) gradients.
+
+``model.eval()`` computes what the runtime computes (to float rounding):
+FPS from index 0 with the lowest index on a tie (picked points stay
+candidates), ``d = (dx*dx + dy*dy) + dz*dz`` in float32, stable kNN, means in
+float64 cast to float32, ``sign(0) = +1``, ``H(x) = x >= t``, inference BN as
+``gamma * (x - mean) / sqrt(var + eps) + beta``, row softmax with the row max
+subtracted, column normalisation ``S / (1e-9 + sum_i S)``. The grouping conv
+is applied to ``[f_j - f_c ; f_c]`` literally in eval mode; in training the
+exact rewrite ``U f_j + (V - U) f_c`` is used (cheaper, same function).
+The per-point embedding is evaluated only on the points stage 1 reads.
+
+Geometry (FPS/kNN indices) has no gradient and depends only on the cloud, so
+``geometry()`` can be computed once per cloud and passed to ``forward``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+BN_EPS = 1e-5
+ATTN_EPS = 1e-9
+
+
+@dataclass
+class BPTConfig:
+    c_emb: int = 64
+    s1_points: int = 512
+    s1_k: int = 32
+    c1: int = 128
+    s2_points: int = 256
+    s2_k: int = 32
+    c2: int = 256
+    n_sa: int = 4
+    c_qk: int = 0  # 0 -> c2 // 4
+    c_fuse: int = 1024
+    d_out: int = 256  # 0 -> no head (d_out = c_fuse)
+    fuse_slope: float = 0.2
+    act_threshold: float = 0.5
+
+    def __post_init__(self):
+        if not self.c_qk:
+            self.c_qk = self.c2 // 4
+
+    @property
+    def has_head(self):
+        return bool(self.d_out)
+
+    def to_dict(self):
+        return asdict(self)
+
+    def convert_args(self):
+        """The bpt-convert options that this configuration needs."""
+        return ["--s1-points", str(self.s1_points), "--s1-k", str(self.s1_k),
+                "--s2-points", str(self.s2_points), "--s2-k", str(self.s2_k),
+                "--fuse-slope", repr(float(self.fuse_slope)),
+                "--act-threshold", repr(float(self.act_threshold))]
+
+
+# ---------------------------------------------------------------- geometry
+
+def _sqd(p, c):
+    """(dx*dx + dy*dy) + dz*dz, float32: p (..., M, 3), c (..., K, 3) -> (..., K, M)."""
+    dx = p[..., None, :, 0] - c[..., :, None, 0]
+    dy = p[..., None, :, 1] - c[..., :, None, 1]
+    dz = p[..., None, :, 2] - c[..., :, None, 2]
+    return (dx * dx + dy * dy) + dz * dz
+
+
+@torch.no_grad()
+def fps(xyz, m):
+    """Farthest point sampling, batched: xyz (B, N, 3) -> (B, m) int64, start at 0."""
+    B, N, _ = xyz.shape
+    mind = torch.full((B, N), float("inf"), dtype=xyz.dtype, device=xyz.device)
+    picks = torch.empty((B, m), dtype=torch.long, device=xyz.device)
+    cur = torch.zeros(B, dtype=torch.long, device=xyz.device)
+    ar = torch.arange(B, device=xyz.device)
+    for t in range(m):
+        picks[:, t] = cur
+        c = xyz[ar, cur]  # (B, 3)
+        dx = xyz[..., 0] - c[:, None, 0]
+        dy = xyz[..., 1] - c[:, None, 1]
+        dz = xyz[..., 2] - c[:, None, 2]
+        d = (dx * dx + dy * dy) + dz * dz
+        mind = torch.minimum(mind, d)
+        cur = torch.argmax(mind, dim=1)  # first maximal index
+    return picks
+
+
+@torch.no_grad()
+def knn(xyz, cent, k, chunk=128):
+    """For each centroid index (B, M), its k nearest indices into xyz (B, N, 3).
+
+    The set of a stable sort (ties: lowest index): topk(k + 1) gives it unless
+    the k-th and (k+1)-th distances tie, and those rows use the stable sort.
+    """
+    B, N, _ = xyz.shape
+    if k > N:
+        raise ValueError(f"k = {k} neighbours requested among {N} points")
+    out = []
+    ar = torch.arange(B, device=xyz.device)[:, None]
+    for s in range(0, cent.shape[1], chunk):
+        c = xyz[ar, cent[:, s:s + chunk]]  # (B, m, 3)
+        d = _sqd(xyz, c)  # (B, m, N)
+        if k < N:
+            v, i = torch.topk(d, k + 1, dim=-1, largest=False, sorted=True)
+            # the set is what matters (the max over neighbours is order-free)
+            tie = v[..., k - 1] == v[..., k]
+            i = i[..., :k]
+            if tie.any():
+                full = torch.sort(d[tie], dim=-1, stable=True).indices[..., :k]
+                i = i.clone()
+                i[tie] = full
+        else:
+            i = torch.sort(d, dim=-1, stable=True).indices[..., :k]
+        out.append(i)
+    return torch.cat(out, dim=1)
+
+
+@torch.no_grad()
+def geometry(xyz, cfg):
+    """Indices of both grouping stages for clouds xyz (B, N, 3) float32.
+
+    Returns dict c1 (B, s1), n1 (B, s1, k1) into the N points, c2 (B, s2),
+    n2 (B, s2, k2) into the s1 stage-1 tokens.
+    """
+    xyz = xyz.float()
+    ar = torch.arange(xyz.shape[0])[:, None]
+    c1 = fps(xyz, cfg.s1_points)
+    n1 = knn(xyz, c1, cfg.s1_k)
+    x1 = xyz[ar, c1]
+    c2 = fps(x1, cfg.s2_points)
+    n2 = knn(x1, c2, cfg.s2_k)
+    return {"c1": c1, "n1": n1, "c2": c2, "n2": n2}
+
+
+# ---------------------------------------------------------------- binarizers
+
+class _SignSTE(torch.autograd.Function):
+    """sign(x) with sign(0) = +1; gradient passed where |x| <= clip."""
+
+    @staticmethod
+    def forward(ctx, x, clip):
+        ctx.save_for_backward(x)
+        ctx.clip = clip
+        return torch.where(x >= 0, torch.ones_like(x), -torch.ones_like(x))
+
+    @staticmethod
+    def backward(ctx, g):
+        (x,) = ctx.saved_tensors
+        return g * (x.abs() <= ctx.clip).to(g.dtype), None
+
+
+class _StepSTE(torch.autograd.Function):
+    """H(x >= t) in {0, 1}; gradient passed where lo <= x <= hi."""
+
+    @staticmethod
+    def forward(ctx, x, t, lo, hi):
+        ctx.save_for_backward(x)
+        ctx.lo, ctx.hi = lo, hi
+        return (x >= t).to(x.dtype)
+
+    @staticmethod
+    def backward(ctx, g):
+        (x,) = ctx.saved_tensors
+        return g * ((x >= ctx.lo) & (x <= ctx.hi)).to(g.dtype), None, None, None
+
+
+def bin_sign(x, clip=1.0):
+    return _SignSTE.apply(x, clip)
+
+
+def bin_step(x, t, lo=0.0, hi=1.0):
+    return _StepSTE.apply(x, t, lo, hi)
+
+
+def mean_abs(x, dims, exact):
+    """mean |x| over dims (keepdim). exact: float64 then cast to float32 (eval)."""
+    if exact:
+        return x.detach().double().abs().mean(dim=dims, keepdim=True).float()
+    return x.abs().mean(dim=dims, keepdim=True)
+
+
+def binary_weight(w, exact):
+    """(alpha, W_b) of a latent weight [out, in]: alpha = mean|W|, W_b = sign(W - mean W)."""
+    if exact:
+        w64 = w.detach().double()
+        mu = w64.mean()
+        alpha = w64.abs().mean().float()
+        wb = torch.where(w64 - mu >= 0, 1.0, -1.0).float()
+        return alpha, wb
+    mu = w.mean()
+    alpha = w.abs().mean()
+    return alpha, bin_sign(w - mu)
+
+
+# ---------------------------------------------------------------- layers
+
+def _bn(x, bn, training):
+    """BatchNorm over the last (channel) axis of x (..., C)."""
+    if training:
+        shp = x.shape
+        return F.batch_norm(x.reshape(-1, shp[-1]), bn.running_mean, bn.running_var,
+                            bn.weight, bn.bias, True, bn.momentum, bn.eps).reshape(shp)
+    return bn.weight * (x - bn.running_mean) / torch.sqrt(bn.running_var + BN_EPS) + bn.bias
+
+
+def _lin(x, conv, bias=True):
+    """1x1 conv on tokens x (..., C_in) -> (..., C_out)."""
+    w = conv.weight[:, :, 0]
+    b = conv.bias if (bias and conv.bias is not None) else None
+    return F.linear(x, w, b)
+
+
+def binary_linear(x, conv, binarizer, thr, training):
+    """MODEL.md binary linear on x (B, n, C_in): alpha * beta * (X_b . W_b^T) + b."""
+    exact = not training
+    alpha, wb = binary_weight(conv.weight[:, :, 0], exact)
+    beta = mean_abs(x, (1, 2), exact)  # per cloud, (B, 1, 1)
+    xb = bin_sign(x) if binarizer == "sign" else bin_step(x, thr)
+    acc = torch.matmul(xb, wb.t())
+    y = (alpha * beta) * acc
+    if conv.bias is not None:
+        y = y + conv.bias
+    return y
+
+
+class LocalOp(nn.Module):
+    """gather_local_*: two conv+BN+ReLU on [f_j - f_c ; f_c], max over neighbours."""
+
+    def __init__(self, c_in, c_out):
+        super().__init__()
+        self.conv1 = nn.Conv1d(c_in, c_out, 1, bias=False)
+        self.conv2 = nn.Conv1d(c_out, c_out, 1, bias=False)
+        self.bn1 = nn.BatchNorm1d(c_out)
+        self.bn2 = nn.BatchNorm1d(c_out)
+
+    def forward(self, f_j, f_c):
+        """f_j (B, M, k, C) neighbour features, f_c (B, M, C) -> (B, M, C_out)."""
+        C = f_c.shape[-1]
+        if self.training:  # exact rewrite: U f_j + (V - U) f_c
+            w = self.conv1.weight[:, :, 0]
+            u, v = w[:, :C], w[:, C:]
+            y = F.linear(f_j, u) + F.linear(f_c, v - u)[:, :, None, :]
+        else:
+            fc = f_c[:, :, None, :].expand_as(f_j)
+            y = _lin(torch.cat([f_j - fc, fc], dim=-1), self.conv1)
+        y = F.relu(_bn(y, self.bn1, self.training))
+        y = F.relu(_bn(_lin(y, self.conv2), self.bn2, self.training))
+        return y.max(dim=2).values
+
+
+class SA(nn.Module):
+    """Offset-attention block (PCT's SA_Layer names)."""
+
+    def __init__(self, c2, c_qk):
+        super().__init__()
+        self.q_conv = nn.Conv1d(c2, c_qk, 1, bias=False)
+        self.k_conv = nn.Conv1d(c2, c_qk, 1, bias=False)
+        self.k_conv.weight = self.q_conv.weight
+        self.v_conv = nn.Conv1d(c2, c2, 1)
+        self.trans_conv = nn.Conv1d(c2, c2, 1)
+        self.after_norm = nn.BatchNorm1d(c2)
+
+    def forward(self, x, binary, thr):
+        tr = self.training
+        if binary:
+            q = binary_linear(x, self.q_conv, "h", thr, tr)
+            v = binary_linear(x, self.v_conv, "h", thr, tr)
+            beta_q = mean_abs(q, (1, 2), not tr)
+            qs = bin_sign(q)
+            e = (beta_q * beta_q) * torch.matmul(qs, qs.transpose(1, 2))
+        else:
+            q = _lin(x, self.q_conv)
+            v = _lin(x, self.v_conv)
+            e = torch.matmul(q, q.transpose(1, 2))
+        z = torch.exp(e - e.max(dim=-1, keepdim=True).values)
+        s = z / z.sum(dim=-1, keepdim=True)
+        a = s / (ATTN_EPS + s.sum(dim=1, keepdim=True))  # column-normalised
+        if binary:
+            beta_a = mean_abs(a, (1, 2), not tr)
+            beta_v = mean_abs(v, (1, 2), not tr)
+            ha = bin_step(a, thr)
+            vs = bin_sign(v)
+            r = (beta_v * beta_a) * torch.matmul(ha.transpose(1, 2), vs)
+            t = binary_linear(x - r, self.trans_conv, "sign", thr, tr)
+        else:
+            r = torch.matmul(a.transpose(1, 2), v)
+            t = _lin(x - r, self.trans_conv)
+        t = F.relu(_bn(t, self.after_norm, tr))
+        return x + t
+
+
+class PtLast(nn.Module):
+    def __init__(self, cfg):
+        super().__init__()
+        c2 = cfg.c2
+        self.conv1 = nn.Conv1d(c2, c2, 1, bias=False)
+        self.conv2 = nn.Conv1d(c2, c2, 1, bias=False)
+        self.bn1 = nn.BatchNorm1d(c2)
+        self.bn2 = nn.BatchNorm1d(c2)
+        for i in range(1, cfg.n_sa + 1):
+            self.add_module(f"sa{i}", SA(c2, cfg.c_qk))
+        self.n_sa = cfg.n_sa
+
+    def forward(self, f1, binary, thr):
+        tr = self.training
+        if binary:
+            x = F.relu(_bn(binary_linear(f1, self.conv1, "h", thr, tr), self.bn1, tr))
+            x = F.relu(_bn(binary_linear(x, self.conv2, "h", thr, tr), self.bn2, tr))
+        else:
+            x = F.relu(_bn(_lin(f1, self.conv1), self.bn1, tr))
+            x = F.relu(_bn(_lin(x, self.conv2), self.bn2, tr))
+        outs = []
+        for i in range(1, self.n_sa + 1):
+            x = getattr(self, f"sa{i}")(x, binary, thr)
+            outs.append(x)
+        return outs
+
+
+class BPT(nn.Module):
+    def __init__(self, cfg: BPTConfig, binary=True):
+        super().__init__()
+        self.cfg = cfg
+        self.binary = binary
+        self.conv1 = nn.Conv1d(3, cfg.c_emb, 1, bias=False)
+        self.conv2 = nn.Conv1d(cfg.c_emb, cfg.c_emb, 1, bias=False)
+        self.bn1 = nn.BatchNorm1d(cfg.c_emb)
+        self.bn2 = nn.BatchNorm1d(cfg.c_emb)
+        self.gather_local_0 = LocalOp(2 * cfg.c_emb, cfg.c1)
+        self.gather_local_1 = LocalOp(2 * cfg.c1, cfg.c2)
+        self.pt_last = PtLast(cfg)
+        self.conv_fuse = nn.Sequential(
+            nn.Conv1d((cfg.n_sa + 1) * cfg.c2, cfg.c_fuse, 1, bias=False),
+            nn.BatchNorm1d(cfg.c_fuse))
+        if cfg.has_head:
+            self.head = nn.Linear(cfg.c_fuse, cfg.d_out)
+
+    def forward(self, xyz, geo=None):
+        """xyz (B, N, 3) float32 -> descriptors (B, d_out). geo: from geometry()."""
+        cfg, tr = self.cfg, self.training
+        xyz = xyz.float()
+        if geo is None:
+            geo = geometry(xyz, cfg)
+        thr = float(cfg.act_threshold)
+        B = xyz.shape[0]
+        ar = torch.arange(B, device=xyz.device)
+        n1, c1 = geo["n1"], geo["c1"]
+        M1, K1 = n1.shape[1], n1.shape[2]
+        # The embedding is per point, so it is computed only on the points that
+        # stage 1 reads (neighbours, then centroids): the same values as
+        # embedding all N points (in training the BN batch statistics are
+        # taken over these points).
+        p = torch.cat([xyz[ar[:, None, None], n1].reshape(B, M1 * K1, 3),
+                       xyz[ar[:, None], c1]], dim=1)
+        f = F.relu(_bn(_lin(p, self.conv1), self.bn1, tr))
+        f = F.relu(_bn(_lin(f, self.conv2), self.bn2, tr))
+        f_j = f[:, :M1 * K1].reshape(B, M1, K1, -1)
+        g = self.gather_local_0(f_j, f[:, M1 * K1:])
+        n2, c2 = geo["n2"], geo["c2"]
+        f1 = self.gather_local_1(g[ar[:, None, None], n2], g[ar[:, None], c2])
+        outs = self.pt_last(f1, self.binary, thr)
+        z = torch.cat(outs + [f1], dim=-1)
+        if self.binary:
+            y = binary_linear(z, self.conv_fuse[0], "h", thr, tr)
+        else:
+            y = _lin(z, self.conv_fuse[0])
+        y = _bn(y, self.conv_fuse[1], tr)
+        y = torch.where(y >= 0, y, cfg.fuse_slope * y)
+        gvec = y.max(dim=1).values
+        if cfg.has_head:
+            gvec = self.head(gvec) if tr else (
+                torch.matmul(self.head.weight, gvec[..., None])[..., 0] + self.head.bias)
+        return gvec
+
+
+def export_state_dict(model):
+    """Float32 tensors with MODEL.md's names (k_conv dropped: it is q_conv)."""
+    sd = {}
+    for k, v in model.state_dict().items():
+        if k.endswith("num_batches_tracked") or k.endswith("k_conv.weight"):
+            continue
+        sd[k] = v.detach().float().contiguous().clone()
+    return sd
+
+
+def config_from_state_dict(sd, **geo):
+    """BPTConfig read off the tensor shapes (geometry fields from kwargs)."""
+    c_emb = sd["conv1.weight"].shape[0]
+    c1 = sd["gather_local_0.conv1.weight"].shape[0]
+    c2 = sd["gather_local_1.conv1.weight"].shape[0]
+    n_sa = 0
+    while f"pt_last.sa{n_sa + 1}.v_conv.weight" in sd:
+        n_sa += 1
+    q = sd.get("pt_last.sa1.q_conv.weight", sd.get("pt_last.sa1.k_conv.weight"))
+    c_fuse = sd["conv_fuse.0.weight"].shape[0]
+    d_out = sd["head.weight"].shape[0] if "head.weight" in sd else 0
+    return BPTConfig(c_emb=c_emb, c1=c1, c2=c2, n_sa=n_sa, c_qk=q.shape[0],
+                     c_fuse=c_fuse, d_out=d_out, **geo)
+
+
+def load_model(sd, binary, **geo):
+    """A BPT in eval mode from a state dict (names of MODEL.md, k_conv optional)."""
+    sd = {k[len("module."):] if k.startswith("module.") else k: v for k, v in sd.items()}
+    cfg = config_from_state_dict(sd, **geo)
+    m = BPT(cfg, binary=binary)
+    full = dict(sd)
+    for i in range(1, cfg.n_sa + 1):
+        q, k = f"pt_last.sa{i}.q_conv.weight", f"pt_last.sa{i}.k_conv.weight"
+        if q not in full:
+            full[q] = full[k]
+        full[k] = full[q]
+    for k, v in list(full.items()):
+        if k.endswith(".weight") and "conv" in k and v.dim() == 2:
+            full[k] = v[:, :, None]
+    missing, unexpected = m.load_state_dict(full, strict=False)
+    missing = [k for k in missing if not k.endswith("num_batches_tracked")]
+    if missing:
+        raise ValueError(f"missing tensors: {missing}")
+    return m.eval()

@@ -1,0 +1,71 @@
+#!/usr/bin/env python3
+"""Export a train.py checkpoint to safetensors (MODEL.md names) and convert it.
+
+    python3 models/export.py /tmp/bpt_runs/bin/best.pt -o models/default.safetensors \
+        [--bpt models/default.bpt --precision binary] [--convert target/release/bpt-convert]
+
+The safetensors file holds float32 tensors named as in MODEL.md (``k_conv``
+is dropped: it is ``q_conv``; ``num_batches_tracked`` is dropped) and, in its
+metadata, the configuration (``bpt_config``, JSON) with the geometry options
+the converter needs. With ``--bpt`` the file is converted with bpt-convert,
+passing those options (``--s1-points ... --s2-k``, ``--fuse-slope``,
+``--act-threshold``) and ``--precision``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+import torch
+from safetensors.torch import save_file
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+from bpt_torch import BPT, BPTConfig, export_state_dict  # noqa: E402
+
+
+def load_trained(path):
+    ck = torch.load(path, map_location="cpu")
+    cfg = BPTConfig(**ck["cfg"])
+    m = BPT(cfg, binary=bool(ck["binary"]))
+    m.load_state_dict(ck["model"])
+    return m.eval(), cfg, ck
+
+
+def export(ckpt, out, bpt=None, precision=None, convert="target/release/bpt-convert"):
+    model, cfg, ck = load_trained(ckpt)
+    sd = export_state_dict(model)
+    meta = {"bpt_config": json.dumps(cfg.to_dict()), "trained_binary": str(bool(ck["binary"])),
+            "train_step": str(ck.get("step")),
+            "recall": json.dumps({k: v for k, v in (ck.get("recall") or {}).items()
+                                  if k != "recall_curve"})}
+    save_file(sd, out, metadata=meta)
+    print(f"wrote {out}: {len(sd)} tensors, {sum(v.numel() for v in sd.values())} values")
+    if bpt:
+        precision = precision or ("binary" if ck["binary"] else "fp")
+        cmd = [convert, "convert", out, "-o", bpt, "--precision", precision] + cfg.convert_args()
+        print(" ".join(cmd))
+        subprocess.run(cmd, check=True)
+    return cfg
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("ckpt", help="best.pt / last.pt of train.py")
+    ap.add_argument("-o", "--out", required=True, help="safetensors output")
+    ap.add_argument("--bpt", default=None, help="also convert to this blob")
+    ap.add_argument("--precision", choices=("binary", "fp"), default=None,
+                    help="blob precision (default: how the checkpoint was trained)")
+    ap.add_argument("--convert", default="target/release/bpt-convert")
+    a = ap.parse_args(argv)
+    export(a.ckpt, a.out, a.bpt, a.precision, a.convert)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,307 @@
+#!/usr/bin/env python3
+"""Train BPT (binary) or its full-precision counterpart on a PointNetVLAD-layout benchmark.
+
+    python3 models/train.py --data /tmp/bench --out /tmp/run_bin --binary
+    python3 models/train.py --data /tmp/bench --out /tmp/run_fp  --fp
+
+The paper's recipe (bpt-place-recognition.tex, "Place recognition implementation
+details"): lazy quadruplet loss (eq. 8) with gamma = 0.5, theta = 0.2; one
+training tuple = 1 anchor + 2 positives + 8 negatives + 1 extra negative; Adam,
+lr 5e-5 decaying to 1e-5 over the run. Positives are within 10 m, negatives
+beyond 50 m (pnv_dataset.training_tuples); the extra negative is beyond 50 m
+from the anchor and from every chosen negative. After the first evaluation,
+half of the negatives are hard negatives (nearest in descriptor space among a
+random candidate set, from a cache of training descriptors refreshed at each
+evaluation), as PointNetVLAD does; the other half stay random.
+
+Every --eval-every steps (and at the end) the test split is evaluated with the
+PointNetVLAD protocol (pnv_dataset.evaluate_recall: each test run a database,
+queries from the others, positive within 25 m) in eval mode, and the best
+checkpoint by recall@1% (then recall@1) is kept as OUT/best.pt. The run stops
+at --epochs or at --deadline (UTC HH:MM), whichever is first; the cosine lr
+schedule runs over the planned steps or the time to the deadline, whichever
+is shorter, so it reaches lr_end at the end either way.
+
+FPS/kNN indices depend only on the cloud, so they are computed once per cloud
+and cached (OUT/../geo_*.pt keyed by the geometry options).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+from bpt_torch import BPT, BPTConfig, geometry  # noqa: E402
+from pnv_dataset import PNVDataset, evaluate_recall  # noqa: E402
+
+
+def log(fh, msg):
+    line = f"[{dt.datetime.utcnow().strftime('%H:%M:%S')}] {msg}"
+    print(line, flush=True)
+    if fh is not None:
+        fh.write(line + "\n")
+        fh.flush()
+
+
+class Data:
+    """All clouds of the train and test split in memory, with cached geometry."""
+
+    def __init__(self, root, cfg, cache_dir, fh=None):
+        self.ds = PNVDataset(root)
+        self.train_ents, self.tq = self.ds.training_tuples()
+        self.test_ents = self.ds.entries("test")
+        self.test_runs = self.ds.runs("test")
+        ents = self.train_ents + self.test_ents
+        paths = [e.path for e in ents]
+        self.n_train = len(self.train_ents)
+        key = f"s1_{cfg.s1_points}_{cfg.s1_k}_s2_{cfg.s2_points}_{cfg.s2_k}"
+        cache = os.path.join(cache_dir, f"geo_{key}.pt")
+        t0 = time.time()
+        self.xyz = torch.from_numpy(np.stack([self.ds.load_submap(p) for p in paths]))
+        log(fh, f"loaded {len(paths)} clouds ({self.n_train} train, {len(self.test_ents)} test) "
+                f"in {time.time() - t0:.1f} s")
+        if os.path.exists(cache):
+            c = torch.load(cache)
+            assert c["paths"] == paths, "geometry cache does not match the data"
+            self.geo = c["geo"]
+        else:
+            t0 = time.time()
+            parts = []
+            for s in range(0, len(paths), 32):
+                parts.append(geometry(self.xyz[s:s + 32], cfg))
+            self.geo = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+            torch.save({"paths": paths, "geo": self.geo}, cache)
+            log(fh, f"geometry for {len(paths)} clouds in {time.time() - t0:.1f} s -> {cache}")
+        xy = np.array([[e.northing, e.easting] for e in self.train_ents])
+        self.train_xy = xy
+        tr = (self.ds.meta or {}).get("train", {})
+        self.neg_radius = float(tr.get("negative_radius_m", 50.0))
+        self.usable = [i for i in range(self.n_train)
+                       if len(self.tq[i]["positives"]) >= 2 and len(self.tq[i]["negatives"]) >= 9]
+        # test split: global indices grouped by run, and positions
+        self.test_groups = []
+        for r in self.test_runs:
+            idx = [self.n_train + k for k, e in enumerate(self.test_ents) if e.run == r]
+            loc = np.array([[self.test_ents[i - self.n_train].northing,
+                             self.test_ents[i - self.n_train].easting] for i in idx]).reshape(-1, 2)
+            self.test_groups.append((idx, loc))
+
+    def batch(self, idx):
+        idx = torch.as_tensor(idx, dtype=torch.long)
+        return self.xyz[idx], {k: v[idx] for k, v in self.geo.items()}
+
+
+@torch.no_grad()
+def describe_all(model, data, idx, bs=32):
+    was = model.training
+    model.eval()
+    out = []
+    for s in range(0, len(idx), bs):
+        x, g = data.batch(idx[s:s + bs])
+        out.append(model(x, g))
+    model.train(was)
+    return torch.cat(out).numpy() if out else np.zeros((0, 0), np.float32)
+
+
+def evaluate(model, data):
+    allidx = [i for idx, _ in data.test_groups for i in idx]
+    d = describe_all(model, data, allidx)
+    descs, locs, s = [], [], 0
+    for idx, loc in data.test_groups:
+        descs.append(d[s:s + len(idx)])
+        locs.append(loc)
+        s += len(idx)
+    return evaluate_recall(descs, locs, 25.0)
+
+
+def lazy_quadruplet(a, p, n, n_star, m1=0.5, m2=0.2):
+    """Paper eq. 8: a (D,), p (Np, D), n (Nn, D), n_star (D,)."""
+    dp = ((p - a) ** 2).sum(-1)  # (Np,)
+    dn = ((n - a) ** 2).sum(-1)  # (Nn,)
+    dn2 = ((n - n_star) ** 2).sum(-1)  # (Nn,)
+    l1 = torch.clamp(dp[:, None] - dn[None, :] + m1, min=0).max()
+    l2 = torch.clamp(dp[:, None] - dn2[None, :] + m2, min=0).max()
+    return l1 + l2, l1, l2
+
+
+def sample_tuple(data, q, rng, cache, n_pos=2, n_neg=8, hard_frac=0.5, n_cand=400):
+    t = data.tq[q]
+    pos = rng.choice(t["positives"], n_pos, replace=False)
+    negs_all = t["negatives"]
+    n_hard = int(round(n_neg * hard_frac)) if cache is not None else 0
+    negs = []
+    if n_hard:
+        cand = rng.choice(negs_all, min(n_cand, len(negs_all)), replace=False)
+        dd = ((cache[cand] - cache[q]) ** 2).sum(1)
+        negs = list(cand[np.argsort(dd)[:n_hard]])
+    rest = np.setdiff1d(negs_all, negs)
+    negs += list(rng.choice(rest, n_neg - len(negs), replace=False))
+    negs = np.asarray(negs)
+    # extra negative: beyond neg_radius from the anchor and every negative
+    xy = data.train_xy
+    far = np.hypot(*(xy[negs_all][:, None, :] - xy[negs][None, :, :]).transpose(2, 0, 1)).min(1) \
+        > data.neg_radius
+    cand = negs_all[far]
+    if len(cand) == 0:
+        cand = rest
+    other = int(rng.choice(cand))
+    return [q] + list(pos) + list(negs) + [other]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--out", required=True)
+    g = ap.add_mutually_exclusive_group(required=True)
+    g.add_argument("--binary", action="store_true")
+    g.add_argument("--fp", action="store_true")
+    ap.add_argument("--c-emb", type=int, default=32)
+    ap.add_argument("--c1", type=int, default=64)
+    ap.add_argument("--c2", type=int, default=128)
+    ap.add_argument("--n-sa", type=int, default=4)
+    ap.add_argument("--c-qk", type=int, default=0)
+    ap.add_argument("--c-fuse", type=int, default=256)
+    ap.add_argument("--d-out", type=int, default=0, help="0 = no head")
+    ap.add_argument("--s1-points", type=int, default=256)
+    ap.add_argument("--s1-k", type=int, default=16)
+    ap.add_argument("--s2-points", type=int, default=128)
+    ap.add_argument("--s2-k", type=int, default=16)
+    ap.add_argument("--epochs", type=float, default=20)
+    ap.add_argument("--steps-per-epoch", type=int, default=0, help="0 = one per usable query")
+    ap.add_argument("--lr", type=float, default=5e-5)
+    ap.add_argument("--lr-end", type=float, default=1e-5)
+    ap.add_argument("--margin1", type=float, default=0.5)
+    ap.add_argument("--margin2", type=float, default=0.2)
+    ap.add_argument("--hard-frac", type=float, default=0.5)
+    ap.add_argument("--eval-every", type=int, default=500)
+    ap.add_argument("--deadline", default=None, help="UTC HH:MM: stop (and evaluate) by then")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (timing)")
+    ap.add_argument("--resume", default=None)
+    a = ap.parse_args(argv)
+
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(a.seed)
+    rng = np.random.default_rng(a.seed)
+    os.makedirs(a.out, exist_ok=True)
+    fh = open(os.path.join(a.out, "train.log"), "a")
+    cfg = BPTConfig(c_emb=a.c_emb, s1_points=a.s1_points, s1_k=a.s1_k, c1=a.c1,
+                    s2_points=a.s2_points, s2_k=a.s2_k, c2=a.c2, n_sa=a.n_sa, c_qk=a.c_qk,
+                    c_fuse=a.c_fuse, d_out=a.d_out)
+    binary = bool(a.binary)
+    log(fh, f"args {json.dumps(vars(a))}")
+    log(fh, f"config {json.dumps(cfg.to_dict())} binary={binary}")
+    data = Data(a.data, cfg, os.path.dirname(os.path.abspath(a.out)), fh)
+    log(fh, f"{len(data.usable)} usable training queries of {data.n_train}")
+
+    model = BPT(cfg, binary=binary)
+    n_par = sum(p.numel() for p in model.parameters())
+    log(fh, f"{n_par} parameters")
+    opt = torch.optim.Adam(model.parameters(), lr=a.lr)
+    spe = a.steps_per_epoch or len(data.usable)
+    total = int(math.ceil(a.epochs * spe))
+    step0, best, hist = 0, None, []
+    if a.resume:
+        ck = torch.load(a.resume)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        step0, best, hist = ck["step"], ck.get("best"), ck.get("hist", [])
+    deadline = None
+    if a.deadline:
+        hh, mm = map(int, a.deadline.split(":"))
+        now = dt.datetime.utcnow()
+        deadline = now.replace(hour=hh, minute=mm, second=0, microsecond=0)
+        if deadline < now:
+            deadline += dt.timedelta(days=1)
+
+    t_begin = time.time()
+    span = (deadline - dt.datetime.utcnow()).total_seconds() if deadline is not None else None
+
+    def lr_at(step):
+        """Cosine from lr to lr_end over the planned steps, or over the time
+        to the deadline if that is shorter (whichever runs out first)."""
+        f = step / max(total, 1)
+        if span:
+            f = max(f, (time.time() - t_begin) / span)
+        f = min(f, 1.0)
+        return a.lr_end + 0.5 * (a.lr - a.lr_end) * (1 + math.cos(math.pi * f))
+
+    def do_eval(step, cache_train):
+        t0 = time.time()
+        r = evaluate(model, data)
+        cache = describe_all(model, data, list(range(data.n_train))) if cache_train else None
+        rec = {"step": step, "epoch": round(step / spe, 3), "recall_at_1": r["recall_at_1"],
+               "recall_at_1pct": r["recall_at_1pct"], "recall_at_5": r["recall_at_5"],
+               "eval_s": round(time.time() - t0, 1)}
+        hist.append(rec)
+        nonlocal best
+        key = (r["recall_at_1pct"], r["recall_at_1"])
+        if best is None or key > (best["recall_at_1pct"], best["recall_at_1"]):
+            best = dict(rec)
+            torch.save({"model": model.state_dict(), "cfg": cfg.to_dict(), "binary": binary,
+                        "step": step, "recall": r}, os.path.join(a.out, "best.pt"))
+        log(fh, f"eval {json.dumps(rec)} best {json.dumps(best)}")
+        torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
+                    "best": best, "hist": hist, "cfg": cfg.to_dict(), "binary": binary},
+                   os.path.join(a.out, "last.pt"))
+        json.dump({"hist": hist, "best": best, "cfg": cfg.to_dict(), "binary": binary},
+                  open(os.path.join(a.out, "hist.json"), "w"), indent=1)
+        return cache
+
+    model.train()
+    cache = None
+    t_start = time.time()
+    run_loss, run_n, run_active, t_win = 0.0, 0, 0, time.time()
+    step = step0
+    order = []
+    while step < total:
+        if deadline is not None and dt.datetime.utcnow() >= deadline:
+            log(fh, "deadline reached")
+            break
+        if a.max_steps and step - step0 >= a.max_steps:
+            break
+        if not order:
+            order = list(rng.permutation(data.usable))
+        q = int(order.pop())
+        idx = sample_tuple(data, q, rng, cache, hard_frac=a.hard_frac)
+        for gph in opt.param_groups:
+            gph["lr"] = lr_at(step)
+        x, geo = data.batch(idx)
+        d = model(x, geo)
+        loss, l1, l2 = lazy_quadruplet(d[0], d[1:3], d[3:11], d[11], a.margin1, a.margin2)
+        opt.zero_grad(set_to_none=True)
+        if loss.item() > 0:
+            loss.backward()
+            opt.step()
+            run_active += 1
+        run_loss += loss.item()
+        run_n += 1
+        step += 1
+        if step % 50 == 0:
+            el = time.time() - t_win
+            log(fh, f"step {step}/{total} ep {step / spe:.2f} loss {run_loss / run_n:.4f} "
+                    f"active {run_active}/{run_n} lr {lr_at(step):.2e} "
+                    f"{el / run_n:.3f} s/step |d| {d.norm(dim=1).mean().item():.2f}")
+            run_loss, run_n, run_active, t_win = 0.0, 0, 0, time.time()
+        if step % a.eval_every == 0:
+            cache = do_eval(step, a.hard_frac > 0)
+    if not hist or hist[-1]["step"] != step:
+        do_eval(step, False)
+    log(fh, f"done: {step} steps in {time.time() - t_start:.0f} s; best {json.dumps(best)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
