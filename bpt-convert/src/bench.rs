@@ -25,11 +25,25 @@ fn stats(mut v: Vec<f64>) -> Value {
 }
 
 /// Runs `runs` timed descriptors after `warmup` untimed ones.
-pub fn bench(model: &Model<'_>, points: &[[f32; 3]], runs: usize, warmup: usize) -> Result<Value> {
+pub fn bench(
+    model: &Model<'_>,
+    points: &[[f32; 3]],
+    runs: usize,
+    warmup: usize,
+    fast: bool,
+) -> Result<Value> {
     if runs == 0 {
         bail!("--runs must be at least 1");
     }
-    let mut arena = vec![0u8; model.arena_bytes(points.len())];
+    let n = points.len();
+    let mut arena = vec![
+        0u8;
+        if fast {
+            model.arena_bytes_fast(n)
+        } else {
+            model.arena_bytes(n)
+        }
+    ];
     let mut out = vec![0f32; model.d_out()];
     for _ in 0..warmup {
         model
@@ -69,11 +83,12 @@ pub fn bench(model: &Model<'_>, points: &[[f32; 3]], runs: usize, warmup: usize)
         "runs": runs,
         "warmup": warmup,
         "threads": 1,
-        "arena_bytes": model.arena_bytes(points.len()),
+        "plan": if fast { "fast" } else { "compact" },
+        "arena_bytes": arena.len(),
         "blob_bytes": model.blob().bytes.len(),
         "total": stats(total),
         "stages": Value::Object(stages),
-        "note": "stage1 includes the embedding: it is recomputed per neighbour inside the grouping (compact arena)",
+        "note": "stage1 includes the embedding (compact plan: recomputed per neighbour; fast plan: once per point)",
     }))
 }
 
@@ -105,9 +120,11 @@ pub fn print_text(r: &Value) {
             f(&v["max_ms"])
         );
     }
-    println!("  (stage1 includes the embedding, recomputed per neighbour)");
+    println!("  (stage1 includes the embedding)");
     println!(
-        "  arena {} bytes, blob {} bytes",
-        r["arena_bytes"], r["blob_bytes"]
+        "  {} plan: arena {} bytes, blob {} bytes",
+        r["plan"].as_str().unwrap_or("?"),
+        r["arena_bytes"],
+        r["blob_bytes"]
     );
 }

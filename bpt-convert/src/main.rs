@@ -101,6 +101,9 @@ enum Cmd {
         /// Read a .bin CLOUD as a KITTI scan.
         #[arg(long)]
         kitti: bool,
+        /// Run the compact plan (least memory) instead of the fast plan.
+        #[arg(long)]
+        compact: bool,
     },
     /// Print the descriptor of each cloud.
     Describe {
@@ -178,6 +181,7 @@ fn run(cli: Cli) -> Result<()> {
             warmup,
             json,
             kitti,
+            compact,
         } => {
             let bytes = load_model(&model)?;
             let m = Model::from_bytes(bytes.bytes()).map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -198,7 +202,7 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 (None, n) => bpt_convert::bench::synthetic_cloud(n.unwrap_or(4096)),
             };
-            let r = bpt_convert::bench::bench(&m, &pts, runs, warmup)?;
+            let r = bpt_convert::bench::bench(&m, &pts, runs, warmup, !compact)?;
             if json {
                 println!("{r}");
             } else {

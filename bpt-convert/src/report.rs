@@ -35,7 +35,7 @@ pub fn report(model: &Model<'_>, n: usize) -> Value {
         }));
     }
     let total = blob.bytes.len();
-    let p = model.arena_plan(n);
+    let p = model.arena_plan(n, false);
     let groups = p.stage1_tokens + p.stage1_scratch.max(p.stage2_scratch);
     let (peak_phase, live) = if groups >= p.transformer_scratch {
         let s = if p.stage1_scratch >= p.stage2_scratch {
@@ -76,6 +76,7 @@ pub fn report(model: &Model<'_>, n: usize) -> Value {
                 "transformer_scratch": p.transformer_scratch,
             },
             "peak_phase": peak_phase, "live_at_peak": live, "alignment_slack": 16,
+            "fast_plan_total_bytes": model.arena_bytes_fast(n),
         },
         "work": {
             "stage1": m(w.stage1), "stage2": m(w.stage2), "transformer": m(w.transformer),

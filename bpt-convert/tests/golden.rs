@@ -108,5 +108,9 @@ fn different_clouds_give_different_descriptors() {
 /// A checkpoint calibrated for the fp network (softmax rows not one-hot).
 #[test]
 fn small_fp_calibrated() {
-    check("small_fp.safetensors", "small_fp.fp.jsonl", small_opts(Precision::Fp));
+    check(
+        "small_fp.safetensors",
+        "small_fp.fp.jsonl",
+        small_opts(Precision::Fp),
+    );
 }

@@ -4,8 +4,14 @@
 //! Streaming: a stage never holds its `k x C` grouped tensor for more than
 //! one centroid. The first conv of a local op uses the exact split
 //! `W [f_j - f_c ; f_c] = U f_j + (V - U) f_c`: `(V - U) f_c + b` is computed
-//! once per centroid (as `(V f_c + b) - U f_c`) and becomes the bias of the
+//! once per centroid (as `(V f_c + b) - U f_c`) and added to the
 //! per-neighbour product `U f_j`, halving that product's work.
+//!
+//! Two plans, bit-identical in their results: *compact* computes `U f_j`
+//! (and, in stage 1, the embedding `f_j`) for every neighbour as it is
+//! gathered; *fast* computes `U f_j` once per input point into a table
+//! (`n x c_out` floats) and gathers rows of it. Both evaluate each row with
+//! the same kernel calls in the same order, so they give the same bits.
 
 use crate::arena::Carver;
 use crate::error::Error;
@@ -33,6 +39,8 @@ pub(crate) struct GroupScratch<'a> {
     cu: &'a mut [f32],
     cproj: &'a mut [f32],
     wrow: &'a mut [f32],
+    /// Fast plan: `U f_j` of every input point, `n_in x c_out` (empty when compact).
+    table: &'a mut [f32],
 }
 
 impl<'a> GroupScratch<'a> {
@@ -42,6 +50,7 @@ impl<'a> GroupScratch<'a> {
         blob: &Blob<'_>,
         stage: usize,
         n_in: usize,
+        fast: bool,
     ) -> Result<Self, Error> {
         let cfg = &blob.config;
         let (k, c_src, c_half, c_out) = if stage == 0 {
@@ -52,6 +61,12 @@ impl<'a> GroupScratch<'a> {
         let (k, c_src, c_half, c_out) =
             (k as usize, c_src as usize, c_half as usize, c_out as usize);
         let emb = if stage == 0 { k * c_half } else { 0 };
+        let table = if fast {
+            n_in.checked_mul(c_out)
+                .ok_or(Error::TooManyPoints { got: n_in })?
+        } else {
+            0
+        };
         Ok(GroupScratch {
             mindist: c.take(n_in)?,
             kd: c.take(k)?,
@@ -66,6 +81,7 @@ impl<'a> GroupScratch<'a> {
             cu: c.take(c_out)?,
             cproj: c.take(c_out)?,
             wrow: c.take(c_out.max(c_half))?,
+            table: c.take(table)?,
         })
     }
 }
@@ -87,23 +103,14 @@ pub(crate) fn embed(
     relu(&mut f[..rows * l2.c_out]);
 }
 
-/// The local op of one centroid: `neigh` (`k x c_half`) are the neighbours'
-/// features, `cfeat` the centroid's; writes the max over neighbours of
-/// `relu(bn_b(conv_b relu(bn_a(conv_a [f_j - f_c ; f_c]))))` into `out`.
-#[allow(clippy::too_many_arguments)]
-fn local_op(
-    layers: &[RealLayer<'_>; 2],
-    neigh: &[f32],
-    k: usize,
+/// `cproj = (V f_c + b) - U f_c` of the first conv `a` of a local op.
+fn centroid_proj(
+    a: &RealLayer<'_>,
     cfeat: &[f32],
     cu: &mut [f32],
     cproj: &mut [f32],
-    h1: &mut [f32],
-    h2: &mut [f32],
     wrow: &mut [f32],
-    out: &mut [f32],
 ) {
-    let [a, b] = layers;
     let half = a.c_in / 2;
     let u = a.w.input_rows(0, half, a.c_out);
     let v = a.w.input_rows(half, half, a.c_out);
@@ -112,17 +119,60 @@ fn local_op(
     for (p, &q) in cproj.iter_mut().zip(cu.iter()) {
         *p -= q;
     }
-    gemm(neigh, k, half, &u, a.c_out, Some(cproj), h1, wrow);
-    relu(&mut h1[..k * a.c_out]);
-    gemm(h1, k, a.c_out, &b.w, b.c_out, Some(b.bias), h2, wrow);
+}
+
+/// `U f` for `rows` feature rows (`x` is `rows x c_in/2`).
+fn u_proj(a: &RealLayer<'_>, x: &[f32], rows: usize, out: &mut [f32], wrow: &mut [f32]) {
+    let half = a.c_in / 2;
+    gemm(
+        x,
+        rows,
+        half,
+        &a.w.input_rows(0, half, a.c_out),
+        a.c_out,
+        None,
+        out,
+        wrow,
+    );
+}
+
+/// The rest of the local op of one centroid, from `h1 = U f_j` (`k x c_out`):
+/// `h1 += cproj`, relu, conv_b, relu, max over the `k` rows into `out`.
+fn local_tail(
+    b: &RealLayer<'_>,
+    h1: &mut [f32],
+    k: usize,
+    cproj: &[f32],
+    h2: &mut [f32],
+    wrow: &mut [f32],
+    out: &mut [f32],
+) {
+    let c_mid = cproj.len();
+    for row in h1.chunks_exact_mut(c_mid.max(1)).take(k) {
+        for (h, &p) in row.iter_mut().zip(cproj) {
+            let v = *h + p;
+            *h = if v < 0.0 { 0.0 } else { v };
+        }
+    }
+    gemm(h1, k, c_mid, &b.w, b.c_out, Some(b.bias), h2, wrow);
     out.fill(f32::NEG_INFINITY);
-    for row in h2.chunks_exact(b.c_out).take(k) {
+    for row in h2.chunks_exact(b.c_out.max(1)).take(k) {
         for (o, &v) in out.iter_mut().zip(row) {
             // relu then max: max(0, v) folded into the running max.
             let v = if v < 0.0 { 0.0 } else { v };
             if v > *o {
                 *o = v;
             }
+        }
+    }
+}
+
+/// Copies rows `idx` of a `stride`-wide table into `dst` (`idx.len() x stride`).
+fn gather(table: &[f32], stride: usize, idx: &[u32], dst: &mut [f32]) {
+    for (d, &j) in dst.chunks_exact_mut(stride.max(1)).zip(idx) {
+        let j = j as usize;
+        if let Some(src) = table.get(j * stride..(j + 1) * stride) {
+            d.copy_from_slice(src);
         }
     }
 }
@@ -140,6 +190,19 @@ pub(crate) fn stage1(
 ) {
     let cfg = &blob.config;
     let (k, c_emb, c1) = (cfg.s1_k as usize, cfg.c_emb as usize, cfg.c1 as usize);
+    let a = &blob.local[0][0];
+    let fast = !s.table.is_empty();
+    if fast {
+        // U f_j of every point, k points at a time through the same buffers.
+        for (chunk, out) in points.chunks(k).zip(s.table.chunks_mut(k * c1)) {
+            let rows = chunk.len();
+            for (g, p) in s.gathered.chunks_exact_mut(3).zip(chunk) {
+                g.copy_from_slice(p);
+            }
+            embed(blob, s.gathered, rows, s.e1, s.f, s.wrow);
+            u_proj(a, s.f, rows, out, s.wrow);
+        }
+    }
     fps(points, s.mindist, idx);
     for ((ci, x), tok) in idx
         .iter()
@@ -151,25 +214,20 @@ pub(crate) fn stage1(
         };
         *x = *c;
         embed(blob, c, 1, s.chid, s.cfeat, s.wrow);
+        centroid_proj(a, &s.cfeat[..c_emb], s.cu, s.cproj, s.wrow);
         knn(points, c, s.kd, s.ki);
-        for (g, &j) in s.gathered.chunks_exact_mut(3).zip(s.ki.iter()) {
-            if let Some(p) = points.get(j as usize) {
-                g.copy_from_slice(p);
+        if fast {
+            gather(s.table, c1, s.ki, s.h1);
+        } else {
+            for (g, &j) in s.gathered.chunks_exact_mut(3).zip(s.ki.iter()) {
+                if let Some(p) = points.get(j as usize) {
+                    g.copy_from_slice(p);
+                }
             }
+            embed(blob, s.gathered, k, s.e1, s.f, s.wrow);
+            u_proj(a, s.f, k, s.h1, s.wrow);
         }
-        embed(blob, s.gathered, k, s.e1, s.f, s.wrow);
-        local_op(
-            &blob.local[0],
-            s.f,
-            k,
-            &s.cfeat[..c_emb],
-            s.cu,
-            s.cproj,
-            s.h1,
-            s.h2,
-            s.wrow,
-            tok,
-        );
+        local_tail(&blob.local[0][1], s.h1, k, s.cproj, s.h2, s.wrow, tok);
     }
 }
 
@@ -186,7 +244,14 @@ pub(crate) fn stage2(
     mut emit: impl FnMut(usize, &[f32]),
 ) {
     let cfg = &blob.config;
-    let (k, c1) = (cfg.s2_k as usize, cfg.c1 as usize);
+    let (k, c1, c2) = (cfg.s2_k as usize, cfg.c1 as usize, cfg.c2 as usize);
+    let a = &blob.local[1][0];
+    let fast = !s.table.is_empty();
+    if fast {
+        for (chunk, out) in tokens1.chunks(k * c1).zip(s.table.chunks_mut(k * c2)) {
+            u_proj(a, chunk, chunk.len() / c1.max(1), out, s.wrow);
+        }
+    }
     fps(xyz1, s.mindist, idx);
     for (t, ci) in idx.iter().enumerate() {
         let ci = *ci as usize;
@@ -194,25 +259,15 @@ pub(crate) fn stage2(
             return;
         };
         s.cfeat.copy_from_slice(cf);
+        centroid_proj(a, s.cfeat, s.cu, s.cproj, s.wrow);
         knn(xyz1, c, s.kd, s.ki);
-        for (g, &j) in s.gathered.chunks_exact_mut(c1).zip(s.ki.iter()) {
-            let j = j as usize;
-            if let Some(src) = tokens1.get(j * c1..(j + 1) * c1) {
-                g.copy_from_slice(src);
-            }
+        if fast {
+            gather(s.table, c2, s.ki, s.h1);
+        } else {
+            gather(tokens1, c1, s.ki, s.gathered);
+            u_proj(a, s.gathered, k, s.h1, s.wrow);
         }
-        local_op(
-            &blob.local[1],
-            s.gathered,
-            k,
-            s.cfeat,
-            s.cu,
-            s.cproj,
-            s.h1,
-            s.h2,
-            s.wrow,
-            row,
-        );
+        local_tail(&blob.local[1][1], s.h1, k, s.cproj, s.h2, s.wrow, row);
         emit(t, row);
     }
 }

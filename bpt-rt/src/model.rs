@@ -76,17 +76,26 @@ impl<'a> Model<'a> {
         self.blob.config.d_out as usize
     }
 
-    /// Arena bytes [`Model::describe`] needs for a cloud of `n` points.
+    /// Arena bytes [`Model::describe`] needs for a cloud of `n` points (the
+    /// compact plan: the least memory).
     pub fn arena_bytes(&self, n: usize) -> usize {
-        self.arena_plan(n).total
+        self.arena_plan(n, false).total
     }
 
-    /// The arena split by phase for `n` points (see [`ArenaPlan`]).
-    pub fn arena_plan(&self, n: usize) -> ArenaPlan {
+    /// Arena bytes with which [`Model::describe`] runs the *fast* plan: the
+    /// grouping convs' `U f_j` computed once per point into a table instead of
+    /// once per neighbour. Same descriptor, bit for bit; more memory.
+    pub fn arena_bytes_fast(&self, n: usize) -> usize {
+        self.arena_plan(n, true).total
+    }
+
+    /// The arena split by phase for `n` points (see [`ArenaPlan`]), for the
+    /// compact or the fast plan.
+    pub fn arena_plan(&self, n: usize, fast: bool) -> ArenaPlan {
         let mut plan = ArenaPlan::default();
         let mut c = Carver::counting();
         // Counting never fails except on arithmetic overflow; report that as usize::MAX.
-        match self.pipeline(&mut c, &[], n, &mut [], Some(&mut plan), &mut |_| {}) {
+        match self.pipeline(&mut c, &[], n, &mut [], fast, Some(&mut plan), &mut |_| {}) {
             Ok(()) => plan,
             Err(_) => ArenaPlan {
                 total: usize::MAX,
@@ -97,7 +106,8 @@ impl<'a> Model<'a> {
 
     /// Computes the descriptor of `points` into `out` (`d_out` floats), using
     /// only `arena` (at least [`Model::arena_bytes`] of `points.len()`) for
-    /// working memory. Never allocates, never panics.
+    /// working memory. Never allocates, never panics. With an arena of at
+    /// least [`Model::arena_bytes_fast`] it runs the fast plan (same result).
     pub fn describe(
         &self,
         points: &[[f32; 3]],
@@ -146,13 +156,14 @@ impl<'a> Model<'a> {
                 got: arena.len(),
             });
         }
+        let fast = arena.len() >= self.arena_bytes_fast(n);
         let skip = arena.as_ptr().align_offset(ALIGN).min(ALIGN);
         let arena = arena
             .get_mut(skip..)
             .ok_or(Error::ArenaTooSmall { needed, got: 0 })?;
         let mut c = Carver::new(arena);
         probe(Stage::Start);
-        self.pipeline(&mut c, points, n, out, None, probe)?;
+        self.pipeline(&mut c, points, n, out, fast, None, probe)?;
         if out.iter().any(|v| !v.is_finite()) {
             return Err(Error::NonFinite);
         }
@@ -167,6 +178,7 @@ impl<'a> Model<'a> {
         points: &[[f32; 3]],
         n: usize,
         out: &mut [f32],
+        fast: bool,
         mut plan: Option<&mut ArenaPlan>,
         probe: &mut dyn FnMut(Stage),
     ) -> Result<(), Error> {
@@ -197,7 +209,7 @@ impl<'a> Model<'a> {
             record(&mut |p| p.stage1_tokens = after_tokens - after_input);
             {
                 let mut s = c12.sub();
-                let mut scratch = GroupScratch::carve(&mut s, blob, 0, n)?;
+                let mut scratch = GroupScratch::carve(&mut s, blob, 0, n, fast)?;
                 let used = s.used();
                 record(&mut |p| p.stage1_scratch = used - after_tokens);
                 if real {
@@ -211,7 +223,7 @@ impl<'a> Model<'a> {
                 let mut s = c12.sub();
                 let idx2: &mut [u32] = s.take(cfg.s2_points as usize)?;
                 let row: &mut [f32] = s.take(c2)?;
-                let mut scratch = GroupScratch::carve(&mut s, blob, 1, s1)?;
+                let mut scratch = GroupScratch::carve(&mut s, blob, 1, s1, fast)?;
                 let used = s.used();
                 record(&mut |p| p.stage2_scratch = used - after_tokens);
                 if real {
