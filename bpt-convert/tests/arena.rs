@@ -144,3 +144,44 @@ fn bad_points_and_output_length_are_errors() {
     model.describe(&same, &mut arena, &mut out).unwrap();
     assert!(out.iter().all(|v| v.is_finite()));
 }
+
+/// The fast plan (per-point `U f_j` tables) gives the compact plan's result bit for bit.
+#[test]
+fn fast_plan_is_bit_identical() {
+    for (ckpt, opts, path) in [
+        (
+            "small.safetensors",
+            small_opts(Precision::Binary),
+            "tests/fixtures/clouds/small_dupes_256.npy",
+        ),
+        (
+            "small.safetensors",
+            small_opts(Precision::Fp),
+            "tests/fixtures/clouds/small_scene_256.npy",
+        ),
+        (
+            "default.safetensors",
+            default_opts(Precision::Binary),
+            "tests/fixtures/clouds/blobs_5000.npy",
+        ),
+    ] {
+        let bytes = blob(ckpt, &opts);
+        let model = bpt_rt::Model::from_bytes(bytes.bytes()).unwrap();
+        let points = cloud(path);
+        let (compact, fast) = (
+            model.arena_bytes(points.len()),
+            model.arena_bytes_fast(points.len()),
+        );
+        assert!(fast > compact);
+        let mut a = vec![0f32; model.d_out()];
+        let mut b = vec![0f32; model.d_out()];
+        model
+            .describe(&points, &mut vec![0u8; compact], &mut a)
+            .unwrap();
+        model
+            .describe(&points, &mut vec![0u8; fast], &mut b)
+            .unwrap();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&a), bits(&b), "{ckpt} {path}");
+    }
+}
