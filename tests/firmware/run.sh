@@ -1,0 +1,156 @@
+#!/usr/bin/env bash
+# Firmware tests: bpt-rt on Cortex-M0/M4/M7 under QEMU (docs/FIRMWARE.md).
+#
+# Builds the host converter, converts the fixture checkpoints, computes the
+# host descriptors, builds every image, runs each under QEMU with a timeout,
+# and prints `image: NAME` followed by its figures. Exits non-zero if any
+# image (or the defmt build check) fails.
+#
+#   bash tests/firmware/run.sh            # everything
+#   bash tests/firmware/run.sh small-m4   # only the images named
+set -uo pipefail
+
+ROOT=$(cd "$(dirname "$0")/../.." && pwd)
+FW=$ROOT/tests/firmware
+GEN=${BPT_FW_GEN:-$FW/target/gen}
+CLOUDS=$ROOT/tests/fixtures/clouds
+CKPT=$ROOT/tests/fixtures/ckpt
+export CARGO_TERM_COLOR=never
+t_start=$(date +%s)
+
+# The same flags as the runners in .cargo/config.toml; the machine and CPU
+# come from the table below. No stdin: -nographic would read the monitor.
+QEMU_FLAGS=(-nographic -semihosting-config enable=on,target=native -icount shift=0)
+
+# name       target                 machine     cpu        timeout/s  build
+# (build "m7": compiled with -C target-cpu=cortex-m7, in its own target dir)
+IMAGES=(
+  "small-m4    thumbv7em-none-eabihf  mps2-an386  cortex-m4  120"
+  "default-m4  thumbv7em-none-eabihf  mps2-an386  cortex-m4  900"
+  "small-m7    thumbv7em-none-eabihf  mps2-an500  cortex-m7  120  m7"
+  "small-m0    thumbv6m-none-eabi     mps2-an385  cortex-m3  300"
+  "fault-m4    thumbv7em-none-eabihf  mps2-an386  cortex-m4  60"
+  "selftest-m4 thumbv7em-none-eabihf  mps2-an386  cortex-m4  300"
+  "selftest-m0 thumbv6m-none-eabi     mps2-an385  cortex-m3  600"
+)
+# fault-m4 must fail: it checks that a HardFault is reported and exits 1.
+EXPECT_FAIL=" fault-m4 "
+
+if [ $# -gt 0 ]; then
+  wanted=" $* "
+  sel=()
+  for row in "${IMAGES[@]}"; do
+    read -r name _ <<<"$row"
+    [[ $wanted == *" $name "* ]] && sel+=("$row")
+  done
+  IMAGES=("${sel[@]}")
+fi
+
+die() { echo "error: $*" >&2; exit 2; }
+command -v qemu-system-arm >/dev/null ||
+  die "qemu-system-arm not found (apt-get install -y qemu-system-arm)"
+installed=$(rustup target list --installed 2>/dev/null || true)
+for t in thumbv7em-none-eabihf thumbv6m-none-eabi; do
+  [[ $installed == *"$t"* ]] || die "Rust target $t missing (rustup target add $t)"
+done
+
+step() { echo "--- $* ($(($(date +%s) - t_start)) s)" >&2; }
+
+step "host converter"
+(cd "$ROOT" && cargo build --release -q -p bpt-convert) || die "building bpt-convert failed"
+CONVERT=$ROOT/target/release/bpt-convert
+
+step "blobs and host descriptors in $GEN"
+mkdir -p "$GEN"
+"$CONVERT" convert "$CKPT/small.safetensors" -o "$GEN/small.bpt" \
+  --s1-points 64 --s1-k 8 --s2-points 32 --s2-k 8 2>/dev/null || die "converting small"
+"$CONVERT" convert "$CKPT/default.safetensors" -o "$GEN/default.bpt" 2>/dev/null ||
+  die "converting default"
+"$CONVERT" describe "$GEN/small.bpt" --json "$CLOUDS"/small_*_256.npy "$CLOUDS/small_exact_64.npy" \
+  >"$GEN/small.jsonl.tmp" && mv "$GEN/small.jsonl.tmp" "$GEN/small.jsonl" || die "describing small"
+"$CONVERT" describe "$GEN/default.bpt" --json "$CLOUDS/uniform_4096.npy" "$CLOUDS/scene_4096.npy" \
+  >"$GEN/default.jsonl.tmp" && mv "$GEN/default.jsonl.tmp" "$GEN/default.jsonl" || die "describing default"
+
+failed=()
+passed=0
+
+step "defmt build check (bpt-rt --features defmt, thumbv7em-none-eabihf)"
+if (cd "$ROOT" && cargo build -q -p bpt-rt --target thumbv7em-none-eabihf --features defmt); then
+  echo "check: defmt build ok"
+  passed=$((passed + 1))
+else
+  echo "check: defmt build FAILED"
+  failed+=(defmt-build)
+fi
+
+# Cargo invocation for an image: the M7 build is tuned for the M7 (FPv5 with
+# double precision, its scheduling) and so has its own target directory.
+cargo_args() { # target extra -> args
+  local args=(--release -q --target "$1")
+  if [ "${2:-}" = m7 ]; then
+    args+=(--config "target.$1.rustflags=['-C','target-cpu=cortex-m7']")
+  fi
+  printf '%s\n' "${args[@]}"
+}
+target_dir() { # target extra -> dir
+  if [ "${2:-}" = m7 ]; then echo "$FW/target/cortex-m7"; else echo "$FW/target"; fi
+}
+
+step "build images"
+declare -A built
+for row in "${IMAGES[@]}"; do
+  read -r name target machine cpu tmo extra <<<"$row"
+  mapfile -t args < <(cargo_args "$target" "$extra")
+  if (cd "$FW" && BPT_FW_GEN=$GEN CARGO_TARGET_DIR=$(target_dir "$target" "$extra") \
+    cargo build "${args[@]}" --bin "$name"); then
+    built[$name]=1
+  else
+    echo "error: building $name failed" >&2
+  fi
+done
+
+for row in "${IMAGES[@]}"; do
+  read -r name target machine cpu tmo extra <<<"$row"
+  echo "image: $name"
+  if [ -z "${built[$name]:-}" ]; then
+    echo "result: FAIL (build)"
+    failed+=("$name")
+    continue
+  fi
+  elf=$(target_dir "$target" "$extra")/$target/release/$name
+  step "run $name on $machine ($cpu), timeout ${tmo}s"
+  t0=$(date +%s)
+  out=$(timeout "$tmo" qemu-system-arm -machine "$machine" -cpu "$cpu" "${QEMU_FLAGS[@]}" \
+    -kernel "$elf" </dev/null 2>&1)
+  rc=$?
+  t1=$(date +%s)
+  echo "$out"
+  echo "machine: $machine ($cpu)"
+  echo "wall_seconds: $((t1 - t0))"
+  if [[ $EXPECT_FAIL == *" $name "* ]]; then
+    if [ $rc -eq 1 ] && grep -q "^error: HardFault" <<<"$out"; then
+      echo "expected: HardFault reported, exit 1: ok"
+      passed=$((passed + 1))
+    else
+      echo "expected: HardFault reported, exit 1: got exit $rc"
+      failed+=("$name")
+    fi
+    continue
+  fi
+  if [ $rc -eq 124 ]; then
+    echo "result: FAIL (timeout after ${tmo}s)"
+    failed+=("$name")
+  elif [ $rc -ne 0 ] || ! grep -q "^result: PASS" <<<"$out"; then
+    echo "exit: $rc"
+    failed+=("$name")
+  else
+    passed=$((passed + 1))
+  fi
+done
+
+echo "run_seconds: $(($(date +%s) - t_start))"
+if [ ${#failed[@]} -gt 0 ]; then
+  echo "failed: ${failed[*]}"
+fi
+echo "firmware: $passed passed, ${#failed[@]} failed"
+[ ${#failed[@]} -eq 0 ]
