@@ -435,3 +435,63 @@ unsafe fn gemm_neon(g: &Gemm<'_>) {
         }
     }
 }
+
+// ---------------------------------------------------------------------------
+// Throughput probes for the benchmarks (the "peak" the kernels are rated
+// against). Not used by the kernels: the kernels never use FMA.
+
+/// Independent accumulator chains of the probes (covers FMA latency 4..8
+/// on two pipes).
+const CHAINS: usize = 16;
+
+#[target_feature(enable = "neon")]
+fn fma_loop(iters: usize) -> f32 {
+    let a = vdupq_n_f32(0.999_999_9);
+    let b = vdupq_n_f32(1.0e-7);
+    let mut acc = [vdupq_n_f32(1.0); CHAINS];
+    for (i, v) in acc.iter_mut().enumerate() {
+        *v = vdupq_n_f32(1.0 + i as f32);
+    }
+    for _ in 0..iters {
+        for v in acc.iter_mut() {
+            *v = vfmaq_f32(b, *v, a);
+        }
+    }
+    acc.iter().map(|&v| vaddvq_f32(v)).sum()
+}
+
+#[target_feature(enable = "neon")]
+fn mul_add_loop(iters: usize) -> f32 {
+    let a = vdupq_n_f32(0.999_999_9);
+    let b = vdupq_n_f32(1.0e-7);
+    let mut acc = [vdupq_n_f32(1.0); CHAINS];
+    for (i, v) in acc.iter_mut().enumerate() {
+        *v = vdupq_n_f32(1.0 + i as f32);
+    }
+    for _ in 0..iters {
+        for v in acc.iter_mut() {
+            *v = vaddq_f32(vmulq_f32(*v, a), b);
+        }
+    }
+    acc.iter().map(|&v| vaddvq_f32(v)).sum()
+}
+
+/// `iters` rounds of 16 q-register FMAs: `(flops, checksum)`.
+pub(super) fn peak_fma(iters: usize) -> Option<(u64, f32)> {
+    if !has_neon() {
+        return None;
+    }
+    // SAFETY: the target has NEON (compile time).
+    let s = unsafe { fma_loop(iters) };
+    Some((iters as u64 * (CHAINS * 4 * 2) as u64, s))
+}
+
+/// `iters` rounds of 16 q-register multiply-then-add pairs.
+pub(super) fn peak_mul_add(iters: usize) -> Option<(u64, f32)> {
+    if !has_neon() {
+        return None;
+    }
+    // SAFETY: the target has NEON (compile time).
+    let s = unsafe { mul_add_loop(iters) };
+    Some((iters as u64 * (CHAINS * 4 * 2) as u64, s))
+}

@@ -370,3 +370,42 @@ pub(crate) fn bias_rows(
         }
     }
 }
+
+/// Throughput probe for benchmarks: `iters` rounds of independent vector FMA
+/// chains (AVX2+FMA ymm on x86_64, NEON q registers on aarch64). Returns the
+/// flops executed (2 per lane per FMA) and a checksum, or `None` where there
+/// is no vector FMA. This is the f32 "peak" the GEMM is rated against; the
+/// kernels themselves never use FMA (see the crate docs on determinism).
+pub fn peak_fma(iters: usize) -> Option<(u64, f32)> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        x86::peak_fma(iters)
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        aarch64::peak_fma(iters)
+    }
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    {
+        let _ = iters;
+        None
+    }
+}
+
+/// [`peak_fma`] with a separate multiply and add per step (the instruction
+/// mix of the deterministic GEMM).
+pub fn peak_mul_add(iters: usize) -> Option<(u64, f32)> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        x86::peak_mul_add(iters)
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        aarch64::peak_mul_add(iters)
+    }
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    {
+        let _ = iters;
+        None
+    }
+}

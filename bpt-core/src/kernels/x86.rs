@@ -294,6 +294,10 @@ unsafe fn dots<const XOR: bool>(x: &[u32], w: &[u32], stride: usize, c: i32, out
             }
         };
     }
+    if k == 8 {
+        // SAFETY: forwarded contract, with k == 8.
+        o = unsafe { one_vector::<XOR>(x, w, stride, c, out) };
+    }
     let full = k / 8 * 8;
     let mask = tail_mask(k - full);
     let zero = _mm256_setzero_si256();
@@ -331,7 +335,7 @@ unsafe fn dots<const XOR: bool>(x: &[u32], w: &[u32], stride: usize, c: i32, out
                 let xv = ld_mask(xp.add(j), mask);
                 for (qi, ri) in q.iter_mut().zip(r) {
                     let v = opv::<XOR>(xv, ld_mask(ri.add(j), mask));
-                    *qi = _mm256_add_epi64(*qi, _mm256_sad_epu8(pc_bytes(v), zero));
+                    *qi = _mm256_add_epi64(*qi, pc_qwords(v));
                 }
             }
         }
@@ -362,12 +366,81 @@ unsafe fn dots<const XOR: bool>(x: &[u32], w: &[u32], stride: usize, c: i32, out
             // SAFETY: the mask enables words j .. k only.
             unsafe {
                 let v = opv::<XOR>(ld_mask(xp.add(j), mask), ld_mask(ri.add(j), mask));
-                q = _mm256_add_epi64(q, _mm256_sad_epu8(pc_bytes(v), zero));
+                q = _mm256_add_epi64(q, pc_qwords(v));
             }
         }
         out[o] = finish1::<XOR>(hsum64(q), c);
         o += 1;
     }
+}
+
+/// `vpsadbw(lut_pos[lo], lut_neg[hi])` = per-qword `popcount(v)`: the
+/// lookups give `4 + pc(lo)` and `4 - pc(hi)`, so `|a - b| = pc(lo) + pc(hi)`
+/// and the byte add before the `vpsadbw` is saved.
+#[inline]
+#[target_feature(enable = "avx2")]
+fn pc_qwords(v: __m256i) -> __m256i {
+    let pos = _mm256_setr_epi8(
+        4, 5, 5, 6, 5, 6, 6, 7, 5, 6, 6, 7, 6, 7, 7, 8, //
+        4, 5, 5, 6, 5, 6, 6, 7, 5, 6, 6, 7, 6, 7, 7, 8,
+    );
+    let neg = _mm256_setr_epi8(
+        4, 3, 3, 2, 3, 2, 2, 1, 3, 2, 2, 1, 2, 1, 1, 0, //
+        4, 3, 3, 2, 3, 2, 2, 1, 3, 2, 2, 1, 2, 1, 1, 0,
+    );
+    let m = _mm256_set1_epi8(0x0f);
+    let lo = _mm256_and_si256(v, m);
+    let hi = _mm256_and_si256(_mm256_srli_epi16::<4>(v), m);
+    _mm256_sad_epu8(_mm256_shuffle_epi8(pos, lo), _mm256_shuffle_epi8(neg, hi))
+}
+
+/// Eight qword-lane count vectors to the eight totals.
+#[inline]
+#[target_feature(enable = "avx2")]
+fn merge8(q: [__m256i; 8]) -> __m256i {
+    let pair = |a: __m256i, b: __m256i| _mm256_or_si256(a, _mm256_slli_epi64::<32>(b));
+    let (ab, cd) = (pair(q[0], q[1]), pair(q[2], q[3]));
+    let s1 = _mm256_add_epi32(_mm256_unpacklo_epi64(ab, cd), _mm256_unpackhi_epi64(ab, cd));
+    let (ef, gh) = (pair(q[4], q[5]), pair(q[6], q[7]));
+    let s2 = _mm256_add_epi32(_mm256_unpacklo_epi64(ef, gh), _mm256_unpackhi_epi64(ef, gh));
+    _mm256_add_epi32(
+        _mm256_permute2x128_si256::<0x20>(s1, s2),
+        _mm256_permute2x128_si256::<0x31>(s1, s2),
+    )
+}
+
+/// Rows of exactly one vector (k == 8, BPT's 256-bit rows): eight outputs
+/// per tile, each `popcount` one [`pc_qwords`]. Returns the outputs done.
+///
+/// # Safety
+/// AVX2; `x.len() == 8 <= stride`, `w.len() >= out.len() * stride`.
+#[target_feature(enable = "avx2")]
+unsafe fn one_vector<const XOR: bool>(
+    x: &[u32],
+    w: &[u32],
+    stride: usize,
+    c: i32,
+    out: &mut [i32],
+) -> usize {
+    let n = out.len();
+    // SAFETY: x has 8 words.
+    let xv = unsafe { ld(x.as_ptr()) };
+    let mut o = 0;
+    while o + 8 <= n {
+        // SAFETY: rows o .. o + 8 lie inside `w` ((o + 7) * stride + 8 <=
+        // n * stride <= w.len()), 8 words read from each; outputs o .. o + 8 <= n.
+        unsafe {
+            let r0 = w.as_ptr().add(o * stride);
+            let mut q = [_mm256_setzero_si256(); 8];
+            for (i, qi) in q.iter_mut().enumerate() {
+                *qi = pc_qwords(opv::<XOR>(xv, ld(r0.add(i * stride))));
+            }
+            let v = finish8::<XOR>(merge8(q), c);
+            _mm256_storeu_si256(out.as_mut_ptr().add(o).cast(), v);
+        }
+        o += 8;
+    }
+    o
 }
 
 /// Stride 1: eight outputs per vector. Returns the outputs done (a multiple
@@ -403,14 +476,13 @@ unsafe fn packed2<const XOR: bool>(x: &[u32], w: &[u32], c: i32, out: &mut [i32]
     let n = out.len();
     let xr = _mm256_set1_epi64x((u64::from(x[0]) | (u64::from(x[1]) << 32)) as i64);
     let idx = _mm256_setr_epi32(0, 2, 4, 6, 1, 3, 5, 7);
-    let zero = _mm256_setzero_si256();
     let mut o = 0;
     while o + 8 <= n {
         // SAFETY: words 2o .. 2o + 16 <= 2n <= w.len(); outputs o .. o + 8 <= n.
         unsafe {
             let p = w.as_ptr().add(2 * o);
-            let a = _mm256_sad_epu8(pc_bytes(opv::<XOR>(xr, ld(p))), zero);
-            let b = _mm256_sad_epu8(pc_bytes(opv::<XOR>(xr, ld(p.add(8)))), zero);
+            let a = pc_qwords(opv::<XOR>(xr, ld(p)));
+            let b = pc_qwords(opv::<XOR>(xr, ld(p.add(8))));
             let t = _mm256_or_si256(a, _mm256_slli_epi64::<32>(b));
             let v = _mm256_permutevar8x32_epi32(t, idx);
             _mm256_storeu_si256(out.as_mut_ptr().add(o).cast(), finish8::<XOR>(v, c));
@@ -430,16 +502,15 @@ unsafe fn packed4<const XOR: bool>(x: &[u32], w: &[u32], c: i32, out: &mut [i32]
     // SAFETY: x has 4 words.
     let xr = _mm256_broadcastsi128_si256(unsafe { _mm_loadu_si128(x.as_ptr().cast()) });
     let idx = _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7);
-    let zero = _mm256_setzero_si256();
     let mut o = 0;
     while o + 8 <= n {
         // SAFETY: words 4o .. 4o + 32 <= 4n <= w.len(); outputs o .. o + 8 <= n.
         unsafe {
             let p = w.as_ptr().add(4 * o);
-            let s0 = _mm256_sad_epu8(pc_bytes(opv::<XOR>(xr, ld(p))), zero);
-            let s1 = _mm256_sad_epu8(pc_bytes(opv::<XOR>(xr, ld(p.add(8)))), zero);
-            let s2 = _mm256_sad_epu8(pc_bytes(opv::<XOR>(xr, ld(p.add(16)))), zero);
-            let s3 = _mm256_sad_epu8(pc_bytes(opv::<XOR>(xr, ld(p.add(24)))), zero);
+            let s0 = pc_qwords(opv::<XOR>(xr, ld(p)));
+            let s1 = pc_qwords(opv::<XOR>(xr, ld(p.add(8))));
+            let s2 = pc_qwords(opv::<XOR>(xr, ld(p.add(16))));
+            let s3 = pc_qwords(opv::<XOR>(xr, ld(p.add(24))));
             let t01 = _mm256_or_si256(s0, _mm256_slli_epi64::<32>(s1));
             let t23 = _mm256_or_si256(s2, _mm256_slli_epi64::<32>(s3));
             let s = _mm256_add_epi32(
@@ -484,7 +555,7 @@ unsafe fn popcount_avx2(x: &[u32]) -> u32 {
     while j + 8 <= n {
         // SAFETY: j + 8 <= n.
         let v = unsafe { ld(p.add(j)) };
-        acc = _mm256_add_epi64(acc, _mm256_sad_epu8(pc_bytes(v), zero));
+        acc = _mm256_add_epi64(acc, pc_qwords(v));
         j += 8;
     }
     let mut total = hsum64(acc);
@@ -682,4 +753,87 @@ unsafe fn gemm_avx2(g: &Gemm<'_>) {
             }
         }
     }
+}
+
+// ---------------------------------------------------------------------------
+// Throughput probes for the benchmarks (the "peak" the kernels are rated
+// against). Not used by the kernels: the kernels never use FMA.
+
+fn has_fma() -> bool {
+    #[cfg(feature = "std")]
+    {
+        std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(feature = "std"))]
+    {
+        cfg!(target_feature = "fma")
+    }
+}
+
+/// Independent accumulator chains of the probes (FMA latency 4 x 2 ports
+/// needs 8; 12 leave margin and fit the 16 ymm registers).
+const CHAINS: usize = 12;
+
+#[target_feature(enable = "avx2,fma")]
+fn fma_loop(iters: usize) -> f32 {
+    let a = _mm256_set1_ps(0.999_999_9);
+    let b = _mm256_set1_ps(1.0e-7);
+    let mut acc = [_mm256_set1_ps(1.0); CHAINS];
+    for (i, v) in acc.iter_mut().enumerate() {
+        *v = _mm256_set1_ps(1.0 + i as f32);
+    }
+    for _ in 0..iters {
+        for v in acc.iter_mut() {
+            *v = _mm256_fmadd_ps(*v, a, b);
+        }
+    }
+    hsum_ps(acc)
+}
+
+#[target_feature(enable = "avx2")]
+fn mul_add_loop(iters: usize) -> f32 {
+    let a = _mm256_set1_ps(0.999_999_9);
+    let b = _mm256_set1_ps(1.0e-7);
+    let mut acc = [_mm256_set1_ps(1.0); CHAINS];
+    for (i, v) in acc.iter_mut().enumerate() {
+        *v = _mm256_set1_ps(1.0 + i as f32);
+    }
+    for _ in 0..iters {
+        for v in acc.iter_mut() {
+            *v = _mm256_add_ps(_mm256_mul_ps(*v, a), b);
+        }
+    }
+    hsum_ps(acc)
+}
+
+#[inline]
+#[target_feature(enable = "avx2")]
+fn hsum_ps(acc: [__m256; CHAINS]) -> f32 {
+    let mut s = _mm256_setzero_ps();
+    for v in acc {
+        s = _mm256_add_ps(s, v);
+    }
+    let h = _mm_add_ps(_mm256_castps256_ps128(s), _mm256_extractf128_ps::<1>(s));
+    let h = _mm_add_ps(h, _mm_movehl_ps(h, h));
+    _mm_cvtss_f32(_mm_add_ss(h, _mm_shuffle_ps::<1>(h, h)))
+}
+
+/// `iters` rounds of 12 ymm FMAs: `(flops, checksum)`, `None` without FMA.
+pub(super) fn peak_fma(iters: usize) -> Option<(u64, f32)> {
+    if !(has_avx2() && has_fma()) {
+        return None;
+    }
+    // SAFETY: AVX2 and FMA were detected just above.
+    let s = unsafe { fma_loop(iters) };
+    Some((iters as u64 * (CHAINS * 8 * 2) as u64, s))
+}
+
+/// `iters` rounds of 12 ymm multiply-then-add pairs: `(flops, checksum)`.
+pub(super) fn peak_mul_add(iters: usize) -> Option<(u64, f32)> {
+    if !has_avx2() {
+        return None;
+    }
+    // SAFETY: AVX2 was detected just above.
+    let s = unsafe { mul_add_loop(iters) };
+    Some((iters as u64 * (CHAINS * 8 * 2) as u64, s))
 }

@@ -1,0 +1,2 @@
+//! Code shared by the benchmarks and `examples/peak.rs`.
+pub mod shapes;
