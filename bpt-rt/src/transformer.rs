@@ -81,6 +81,7 @@ pub(crate) struct BinaryScratch<'a> {
     dots: &'a mut [i32],
     pooled: &'a mut [f32],
     wrow: &'a mut [f32],
+    etable: &'a mut [f32],
 }
 
 impl<'a> BinaryScratch<'a> {
@@ -101,6 +102,7 @@ impl<'a> BinaryScratch<'a> {
             dots: c.take(wide)?,
             pooled: c.take(cf)?,
             wrow: c.take(cfg.d_out as usize)?,
+            etable: c.take(qk + 1)?,
         })
     }
 }
@@ -129,22 +131,41 @@ fn softmax(e: &mut [f32]) {
     }
 }
 
-/// Row `i` of the binary energy `E[i][j] = beta_Q^2 * sum_c sign(Q_ic) sign(Q_jc)`, softmaxed.
+/// `table[p] = expf(e_p - e_max)` for the `c_qk + 1` values the binary
+/// energy can take: `e_p = beta_Q^2 (c_qk - 2p)`, `p` the popcount of
+/// `sign(Q_i) ^ sign(Q_j)`. Every row's maximum is its diagonal,
+/// `beta_Q^2 c_qk`, so one table serves all rows: the same floats as calling
+/// `expf` per entry, at `c_qk + 1` calls per block instead of `n^2`.
+fn exp_table(bq2: f32, qk: usize, table: &mut [f32]) {
+    let m = bq2 * qk as f32;
+    for (p, t) in table.iter_mut().enumerate().take(qk + 1) {
+        let d = qk as i32 - 2 * p as i32;
+        *t = libm::expf(bq2 * d as f32 - m);
+    }
+}
+
+/// Row `i` of `softmax(E)` with the binary energy
+/// `E[i][j] = beta_Q^2 * sum_c sign(Q_ic) sign(Q_jc)`, via [`exp_table`].
 fn binary_attention_row(
     qb: &[u32],
     wq: usize,
     qk: usize,
     i: usize,
-    bq2: f32,
+    table: &[f32],
     dots: &mut [i32],
     out: &mut [f32],
 ) {
     let n = out.len();
     xor_dots(row(qb, i, wq), qb, wq, qk, &mut dots[..n]);
+    let mut sum = 0.0f32;
     for (e, &d) in out.iter_mut().zip(dots.iter()) {
-        *e = bq2 * d as f32;
+        let p = ((qk as i32 - d) / 2) as usize;
+        *e = table.get(p).copied().unwrap_or(0.0);
+        sum += *e;
     }
-    softmax(out);
+    for e in out.iter_mut() {
+        *e /= sum;
+    }
 }
 
 /// Runs the binary transformer, conv_fuse, max-pool and head; writes the descriptor.
@@ -217,10 +238,11 @@ pub(crate) fn run_binary(
         }
         let beta_q = mean(q_sum, n * qk);
         let bq2 = beta_q * beta_q;
+        exp_table(bq2, qk, s.etable);
         // Pass 1: column sums of the softmaxed energy.
         s.colsum.fill(0.0);
         for i in 0..n {
-            binary_attention_row(s.qb, wq, qk, i, bq2, s.dots, &mut s.row[..n]);
+            binary_attention_row(s.qb, wq, qk, i, s.etable, s.dots, &mut s.row[..n]);
             for (c, &v) in s.colsum.iter_mut().zip(s.row[..n].iter()) {
                 *c += v;
             }
@@ -229,7 +251,7 @@ pub(crate) fn run_binary(
         s.at.fill(0);
         let mut a_sum = 0.0f64;
         for i in 0..n {
-            binary_attention_row(s.qb, wq, qk, i, bq2, s.dots, &mut s.row[..n]);
+            binary_attention_row(s.qb, wq, qk, i, s.etable, s.dots, &mut s.row[..n]);
             for (j, (&v, &cs)) in s.row[..n].iter().zip(s.colsum.iter()).enumerate() {
                 let a = v / (1e-9 + cs);
                 a_sum += a as f64;
