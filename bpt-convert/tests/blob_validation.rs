@@ -1202,7 +1202,6 @@ fn intact_blob_still_loads_and_describes() {
 /// the popcount forms need no masking"): with padding bits set in SaT's rows
 /// the blob is accepted and the descriptor silently changes.
 #[test]
-#[ignore = "bpt-core does not check the padding bits of binary weight rows"]
 fn spec_gap_binary_padding_bits_must_be_zero() {
     let b = tiny_blob(Precision::Binary, RealDtype::F32);
     let l = Layout::of(&b);
@@ -1221,7 +1220,6 @@ fn spec_gap_binary_padding_bits_must_be_zero() {
 
 /// FORMAT.md: "A section of length 0 has offset 0."
 #[test]
-#[ignore = "bpt-core does not check the offset of empty sections"]
 fn spec_gap_empty_section_offset_must_be_zero() {
     let b = tiny_blob(Precision::Binary, RealDtype::F32);
     let l = Layout::of(&b);
@@ -1231,7 +1229,6 @@ fn spec_gap_empty_section_offset_must_be_zero() {
 
 /// FORMAT.md: the padding after the configuration and after the layer table is zero.
 #[test]
-#[ignore = "bpt-core does not check the padding bytes"]
 fn spec_gap_padding_bytes_must_be_zero() {
     let b = tiny_blob(Precision::Binary, RealDtype::F32);
     let l = Layout::of(&b);

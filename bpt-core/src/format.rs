@@ -445,7 +445,8 @@ impl<'a> Sections<'a> {
             });
         }
         if len == 0 {
-            return Ok(&[]);
+            // An empty section has offset 0 (docs/FORMAT.md).
+            return if off == 0 { Ok(&[]) } else { Err(err) };
         }
         let end = off.checked_add(len).ok_or(err)?;
         if off % SECTION_ALIGN != 0 || off < self.data.start || end > self.data.end {
@@ -518,6 +519,13 @@ impl<'a> Blob<'a> {
                 what: "data offset",
             });
         }
+        let zero =
+            |r: core::ops::Range<usize>| bytes.get(r).is_some_and(|b| b.iter().all(|&x| x == 0));
+        if !zero(HEADER_LEN + config_len..table_off) || !zero(table_end..data_off) {
+            return Err(FormatError::BadHeader {
+                what: "padding not zero",
+            });
+        }
         let table: &[LayerRecord] = cast(bytes.get(table_off..table_end).ok_or(
             FormatError::BadHeader {
                 what: "layer table",
@@ -569,11 +577,24 @@ impl<'a> Blob<'a> {
                     return Err(bad("negative alpha"));
                 }
                 let (wl, sl, hl) = section_lens(Encoding::Binary, ci, co);
+                let stride = bits::words(ci);
+                let words: &[u32] =
+                    cast(sections.get(rec.weight_off, rec.weight_len, wl, index)?)?;
+                // The popcount forms rely on zero padding bits past c_in.
+                if ci % 32 != 0 {
+                    let mask = !0u32 << (ci % 32);
+                    if words
+                        .chunks_exact(stride)
+                        .any(|r| r.last().is_some_and(|w| w & mask != 0))
+                    {
+                        return Err(bad("padding bits of a binary weight row not zero"));
+                    }
+                }
                 let layer = BinaryLayer {
                     c_in: ci,
                     c_out: co,
-                    stride: bits::words(ci),
-                    bits: cast(sections.get(rec.weight_off, rec.weight_len, wl, index)?)?,
+                    stride,
+                    bits: words,
                     alpha: rec.alpha,
                     threshold: rec.threshold,
                     binarizer,
@@ -629,7 +650,7 @@ impl<'a> Blob<'a> {
                         RealWeights::F32(f)
                     }
                 };
-                if encoding != Encoding::RealI8 && rec.scale_len != 0 {
+                if encoding != Encoding::RealI8 && (rec.scale_len != 0 || rec.scale_off != 0) {
                     return Err(bad("unexpected scale section"));
                 }
                 let layer = RealLayer {
@@ -746,9 +767,12 @@ impl<'a> Blob<'a> {
         let h = parse_header(self.bytes).ok();
         let table = h.and_then(|h| {
             let off = h.layer_table_off as usize;
-            self.bytes.get(off..off + h.layer_count as usize * RECORD_LEN)
+            self.bytes
+                .get(off..off + h.layer_count as usize * RECORD_LEN)
         });
-        table.and_then(|t| bytemuck::try_cast_slice(t).ok()).unwrap_or(&[])
+        table
+            .and_then(|t| bytemuck::try_cast_slice(t).ok())
+            .unwrap_or(&[])
     }
 }
 
@@ -770,5 +794,12 @@ pub fn layer_name(kind: u8, block: u8) -> (&'static str, Option<u8>) {
         12 => "head",
         _ => "?",
     };
-    (name, if (8..=10).contains(&kind) { Some(block + 1) } else { None })
+    (
+        name,
+        if (8..=10).contains(&kind) {
+            Some(block + 1)
+        } else {
+            None
+        },
+    )
 }
