@@ -3,10 +3,13 @@
 //! Converts trained PCT/BPT checkpoints (safetensors) into model blobs and
 //! runs them: `convert`, `describe`, and the float references the tests
 //! compare the runtime against.
+pub mod baseline;
 pub mod bench;
 pub mod blobfile;
 pub mod checkpoint;
 pub mod cloud;
 pub mod convert;
+pub mod demo;
+pub mod eval;
 pub mod reference;
 pub mod report;

@@ -37,6 +37,10 @@ enum RealArg {
 
 #[derive(Subcommand)]
 enum Cmd {
+    /// PointNetVLAD evaluation (recall@N, recall@1%) of a model on a benchmark folder.
+    Eval(bpt_convert::eval::EvalArgs),
+    /// Loop closure on a sample sequence through PlaceDb, against ground truth; draws a PNG.
+    Demo(bpt_convert::demo::DemoArgs),
     /// Convert a safetensors checkpoint (PCT state-dict names) into a model blob.
     Convert {
         /// Input checkpoint (.safetensors).
@@ -142,6 +146,8 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
+        Cmd::Eval(args) => bpt_convert::eval::run(&args),
+        Cmd::Demo(args) => bpt_convert::demo::run(&args),
         Cmd::Convert {
             input,
             output,
