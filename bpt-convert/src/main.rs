@@ -125,7 +125,15 @@ enum Cmd {
         /// Read .bin files as KITTI velodyne scans (float32 x, y, z, intensity).
         #[arg(long)]
         kitti: bool,
+        /// The clouds are raw sensor scans (.bin = KITTI, .pcd, .npy; NaN returns
+        /// dropped): build the submap first (default submap options).
+        #[arg(long)]
+        raw: bool,
     },
+    /// Raw LiDAR scan(s) to one PointNetVLAD submap (accumulated with --poses).
+    Submap(bpt_convert::submap_cmd::SubmapArgs),
+    /// A KITTI odometry sequence in the PointNetVLAD layout (submaps + locations).
+    Dataset(bpt_convert::dataset::DatasetArgs),
 }
 
 fn main() {
@@ -243,7 +251,10 @@ fn run(cli: Cli) -> Result<()> {
             json,
             reference,
             kitti,
-        } => cmd_describe(&model, &clouds, json, reference, kitti),
+            raw,
+        } => cmd_describe(&model, &clouds, json, reference, kitti, raw),
+        Cmd::Submap(a) => bpt_convert::submap_cmd::run(&a),
+        Cmd::Dataset(a) => bpt_convert::dataset::run(&a),
     }
 }
 
@@ -305,13 +316,21 @@ fn cmd_describe(
     json: bool,
     use_reference: bool,
     kitti: bool,
+    raw: bool,
 ) -> Result<()> {
     let bytes = load_model(model_path)?;
     let model = Model::from_bytes(bytes.bytes()).map_err(|e| anyhow::anyhow!("{e}"))?;
     let mut arena = Vec::new();
     let mut desc = vec![0f32; model.d_out()];
     for path in clouds {
-        let points = read_cloud(path, kitti)?;
+        let points = if raw {
+            let scan = bpt_convert::accumulate::read_scan(path, Default::default())?;
+            let n = (model.config().s1_points as usize).max(4096);
+            bpt_convert::accumulate::raw_to_submap_n(&scan, n)
+                .with_context(|| format!("submap of {}", path.display()))?
+        } else {
+            read_cloud(path, kitti)?
+        };
         if use_reference {
             // The reference has no arena; run the runtime's input checks first.
             let need = model.config().s1_points as usize;
