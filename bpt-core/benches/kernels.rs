@@ -153,27 +153,38 @@ fn out_dir() -> PathBuf {
         .join("criterion")
 }
 
-/// Criterion's median estimate (ns per iteration) of a benchmark, if saved.
-fn median_ns(id: &str) -> Option<f64> {
-    let p = out_dir().join(id).join("new/estimates.json");
+/// The fastest sample criterion recorded for a benchmark (ns per
+/// iteration): on a shared machine the least-disturbed sample is the best
+/// estimate of what the code can do, for the kernels and the peaks alike.
+fn best_ns(id: &str) -> Option<f64> {
+    let p = out_dir().join(id).join("new/sample.json");
     let s = std::fs::read_to_string(p).ok()?;
-    let m = &s[s.find("\"median\"")?..];
-    let v = &m[m.find("\"point_estimate\":")? + 17..];
-    v[..v.find([',', '}'])?].trim().parse().ok()
+    let list = |key: &str| -> Option<Vec<f64>> {
+        let m = &s[s.find(key)? + key.len()..];
+        let m = &m[m.find('[')? + 1..];
+        let m = &m[..m.find(']')?];
+        m.split(',').map(|v| v.trim().parse().ok()).collect()
+    };
+    let (iters, times) = (list("\"iters\"")?, list("\"times\"")?);
+    iters
+        .iter()
+        .zip(&times)
+        .map(|(i, t)| t / i)
+        .min_by(|a, b| a.total_cmp(b))
 }
 
 /// The fractions of peak, from the estimates criterion just wrote.
 fn summary() {
-    println!("\n== fraction of peak (criterion medians, per-thread CPU time)");
+    println!("\n== fraction of peak (fastest criterion sample, per-thread CPU time)");
     for k in paths() {
         let p = k.path.name();
-        let Some(peak_ns) = median_ns(&format!("popcount_peak/{p}")) else {
+        let Some(peak_ns) = best_ns(&format!("popcount_peak/{p}")) else {
             continue;
         };
         let peak = 2.0 * 32.0 * PEAK_WORDS as f64 / peak_ns; // Gbinop/s
         println!("[{p}] popcount peak {peak:.1} Gbinop/s");
         for (name, _, bits, c_out, rows) in BINARY_SHAPES {
-            if let Some(ns) = median_ns(&format!("binary/{name}/{p}")) {
+            if let Some(ns) = best_ns(&format!("binary/{name}/{p}")) {
                 let r = 2.0 * (rows * c_out * bits) as f64 / ns;
                 println!(
                     "[{p}]   {name:<26} {r:7.1} Gbinop/s {:5.1}% of peak",
@@ -183,7 +194,7 @@ fn summary() {
         }
     }
     let probe = |n: &str| {
-        let ns = median_ns(&format!("f32_peak/{n}"))?;
+        let ns = best_ns(&format!("f32_peak/{n}"))?;
         let flops = kernels::peak_fma(PROBE_ITERS)?.0 as f64;
         Some(flops / ns)
     };
@@ -197,7 +208,7 @@ fn summary() {
     for k in paths() {
         let p = k.path.name();
         for (rows, c_in, c_out) in GEMM_SHAPES {
-            if let Some(ns) = median_ns(&format!("gemm/r{rows}_{c_in}-{c_out}/{p}")) {
+            if let Some(ns) = best_ns(&format!("gemm/r{rows}_{c_in}-{c_out}/{p}")) {
                 let r = 2.0 * (rows * c_in * c_out) as f64 / ns;
                 println!(
                     "[{p}]   rows {rows:>3} {c_in:>4}->{c_out:<4} {r:7.2} GFLOP/s {:5.1}% of FMA peak",

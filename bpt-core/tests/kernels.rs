@@ -19,7 +19,7 @@ fn selftest_all_paths() {
             }
             Event::Skipped { path } => {
                 println!(
-                    "selftest: {:>7} skipped (not available on this target/CPU)",
+                    "selftest: {:>7} skipped (not on this target/CPU, or not enabled in this build)",
                     path.name()
                 )
             }
@@ -66,9 +66,16 @@ fn dispatch_matches_build_configuration() {
     #[cfg(target_arch = "aarch64")]
     assert_eq!(p, Path::Neon);
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
+    {
         // The tests build bpt-core with `std`: run-time detection.
-        assert_eq!(p, Path::Avx2);
+        let avx512 = cfg!(feature = "avx512")
+            && std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512vpopcntdq");
+        if avx512 {
+            assert_eq!(p, Path::Avx512);
+        } else if std::arch::is_x86_feature_detected!("avx2") {
+            assert_eq!(p, Path::Avx2);
+        }
     }
 }
 

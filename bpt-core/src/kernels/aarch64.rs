@@ -31,6 +31,7 @@ pub(super) fn neon_kernels() -> Option<Kernels> {
 }
 
 /// The best set for this target (compile time).
+#[cfg_attr(feature = "force-scalar", allow(dead_code))]
 #[inline]
 pub(super) fn best() -> Kernels {
     if has_neon() {

@@ -12,10 +12,11 @@
 //! | path | target | binary kernels | f32 GEMM | selected |
 //! |---|---|---|---|---|
 //! | `scalar` | any | `count_ones` on `u64` pairs, 4 outputs per tile | scalar rows (auto-vectorised across outputs) | fallback, or `force-scalar` |
-//! | `swar` | any (pure Rust) | SWAR with a tree merge of 3 words, late byte reduction | scalar | `arm` + `target_os = "none"` (Cortex-M) |
+//! | `swar` | any (pure Rust) | SWAR tree merge of word pairs, byte counters folded late, 2 outputs per tile | scalar | `arm` + `target_os = "none"` (Cortex-M) |
 //! | `popcnt` | x86_64 | `scalar` compiled with POPCNT | scalar | POPCNT but no AVX2 |
-//! | `avx2` | x86_64 | nibble-table `vpshufb`, 4 outputs per tile, `vpsadbw` late reduction; packed rows for strides 1/2/4 | 4x16 / 1x64 register-blocked mul+add | AVX2 |
-//! | `neon` | aarch64 | `vcntq_u8`, 4 outputs per tile, pairwise late reduction; packed rows for stride 2 | 4x16 / 1x32 register-blocked mul+add | always (NEON is baseline) |
+//! | `avx2` | x86_64 | nibble-table `vpshufb`, `vpsadbw` late reduction, 4/8 outputs per tile; rows of 1/2/4 words packed several per vector | 4x16 / 1x64 register-blocked mul+add | AVX2 |
+//! | `avx512` | x86_64, feature `avx512` | `vpopcntq` on zmm, 8 outputs per tile, shuffle-tree reduction; rows of 2/8 words packed | the AVX2 one | AVX-512F + VPOPCNTDQ |
+//! | `neon` | aarch64 | `vcntq_u8`, 4 outputs per tile, pairwise late reduction; rows of 2 words packed | 4x16 / 1x32 register-blocked mul+add | NEON (baseline) |
 //!
 //! On x86_64 with the `std` feature the choice is made at run time
 //! (`is_x86_feature_detected!`, cached); without `std` it is made at compile
@@ -99,17 +100,20 @@ pub enum Path {
     Popcnt,
     /// x86_64 AVX2 (binary and f32).
     Avx2,
+    /// x86_64 AVX-512 VPOPCNTDQ binary kernels; the AVX2 f32 GEMM.
+    Avx512,
     /// aarch64 NEON (binary and f32).
     Neon,
 }
 
 impl Path {
     /// Every path, in order of preference from most portable up.
-    pub const ALL: [Path; 5] = [
+    pub const ALL: [Path; 6] = [
         Path::Scalar,
         Path::Swar,
         Path::Popcnt,
         Path::Avx2,
+        Path::Avx512,
         Path::Neon,
     ];
 
@@ -120,6 +124,7 @@ impl Path {
             Path::Swar => "swar",
             Path::Popcnt => "popcnt",
             Path::Avx2 => "avx2",
+            Path::Avx512 => "avx512",
             Path::Neon => "neon",
         }
     }
@@ -133,6 +138,8 @@ impl Path {
             Path::Popcnt => x86::popcnt_kernels(),
             #[cfg(target_arch = "x86_64")]
             Path::Avx2 => x86::avx2_kernels(),
+            #[cfg(target_arch = "x86_64")]
+            Path::Avx512 => x86::avx512_kernels(),
             #[cfg(target_arch = "aarch64")]
             Path::Neon => aarch64::neon_kernels(),
             #[allow(unreachable_patterns)]

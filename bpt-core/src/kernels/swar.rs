@@ -4,13 +4,28 @@
 //!
 //! Scheme (a tree merge with late reduction): each combined word `x ^ w` or
 //! `x & w` goes through only the first two SWAR steps, giving eight 4-bit
-//! counts (each <= 4). Three such words are added nibble-wise (<= 12, no
-//! carry), the sum is split into four byte counts (<= 24) and accumulated;
-//! after at most 10 triples (30 words, bytes <= 240) the bytes are folded to
-//! a scalar. Per word that is about 7 ALU operations instead of ~12, and one
-//! fold per row instead of a multiply per word. Pure safe Rust: it builds and
-//! is tested on every target, and is the dispatch choice on
-//! `cfg(all(target_arch = "arm", target_os = "none"))`.
+//! counts (each <= 4). Two such words are added nibble-wise (<= 8, no
+//! carry), split into four byte counts (<= 16) and accumulated; every 15
+//! pairs (30 words, bytes <= 240) and at the end of the row the bytes are
+//! folded to a scalar with shifts and masks (no multiply: some Cortex-M0
+//! parts have a 32-cycle multiplier). Two outputs share each `x` load (more
+//! would spill on ARMv7-M). Rows shorter than 4 words use the `scalar`
+//! 4-output tiles instead.
+//!
+//! Chosen by measurement: instructions per 32-bit word of `xor_dots` (64
+//! outputs), counted by QEMU (`-icount shift=0`, SysTick) on mps2-an386
+//! (Cortex-M4, `thumbv7em-none-eabihf`) and mps2-an385 (`thumbv6m-none-eabi`
+//! code), all pure Rust:
+//!
+//! | words/row | this (M4) | `count_ones` u64 x4 tile (M4) | u32 `count_ones` (M4) | byte table (M4) | this (M0) | u64 x4 (M0) | byte table (M0) |
+//! |---|---|---|---|---|---|---|---|
+//! | 2  | 18.0 | 20.7 | 28.0 | 29.0 | (= u64 x4) | 32.6 | 39.6 |
+//! | 8  | 17.1 | 16.8 | 18.8 | 18.9 | 25.0 | 25.7 | 24.4 |
+//! | 40 | 14.1 | 15.8 | 16.2 | 16.8 | 21.1 | 23.8 | 21.5 |
+//!
+//! (The byte table also costs 2-cycle loads on an M4 and 256 B of flash.)
+//! Pure safe Rust: it builds and is tested on every target, and is the
+//! dispatch choice on `cfg(all(target_arch = "arm", target_os = "none"))`.
 
 use super::{bin_args, scalar, Kernels, Path};
 
@@ -27,8 +42,6 @@ const M1: u32 = 0x5555_5555;
 const M2: u32 = 0x3333_3333;
 const M4: u32 = 0x0F0F_0F0F;
 const M8: u32 = 0x00FF_00FF;
-/// Words per chunk: 10 triples keep every byte counter <= 240.
-const CHUNK: usize = 30;
 
 /// Eight 4-bit popcounts of `v` (each <= 4).
 #[inline(always)]
@@ -59,58 +72,115 @@ fn op<const XOR: bool>(a: u32, b: u32) -> u32 {
     }
 }
 
-/// `popcount(op(x, row))` over `x.len()` words (`row.len() >= x.len()`).
+/// Bytes of a word pair's counts: two nibble counts (each <= 4) added
+/// (<= 8, no carry), then split into bytes (<= 16).
+#[inline(always)]
+fn pair_bytes(a: u32, b: u32) -> u32 {
+    bytes(nibbles(a) + nibbles(b))
+}
+
+/// Rows shorter than this many words go to the `scalar` 4-output tiles
+/// (`count_ones` on `u64` pairs), measured faster there (see the module docs).
+const SHORT: usize = 4;
+
+/// Word pairs per fold: 15 pairs keep every byte counter <= 240, and a last
+/// odd word adds at most 8.
+const PAIRS: usize = 15;
+
+/// `popcount(op(x, row))` for one row (`row.len() >= x.len()`).
 #[inline(always)]
 fn row_count<const XOR: bool>(x: &[u32], row: &[u32]) -> u32 {
-    let mut total = 0;
     let row = &row[..x.len()];
-    for (xc, rc) in x.chunks(CHUNK).zip(row.chunks(CHUNK)) {
-        let mut b = 0u32;
-        let mut xt = xc.chunks_exact(3);
-        let mut rt = rc.chunks_exact(3);
-        for (a, w) in (&mut xt).zip(&mut rt) {
-            let n = nibbles(op::<XOR>(a[0], w[0]))
-                + nibbles(op::<XOR>(a[1], w[1]))
-                + nibbles(op::<XOR>(a[2], w[2]));
-            b += bytes(n);
+    let (mut b, mut total, mut pairs) = (0u32, 0u32, 0);
+    let mut xp = x.chunks_exact(2);
+    let mut rp = row.chunks_exact(2);
+    for (a, w) in (&mut xp).zip(&mut rp) {
+        b += pair_bytes(op::<XOR>(a[0], w[0]), op::<XOR>(a[1], w[1]));
+        pairs += 1;
+        if pairs == PAIRS {
+            total += fold(b);
+            (b, pairs) = (0, 0);
         }
-        let mut n = 0;
-        for (&a, &w) in xt.remainder().iter().zip(rt.remainder()) {
-            n += nibbles(op::<XOR>(a, w));
-        }
-        // A short tail only occurs in a chunk of < 30 words: bytes stay <= 240.
-        b += bytes(n);
-        total += fold(b);
     }
-    total
+    if let ([a], [w]) = (xp.remainder(), rp.remainder()) {
+        b += bytes(nibbles(op::<XOR>(*a, *w)));
+    }
+    total + fold(b)
+}
+
+/// `out[o] = finish(popcount(op(x, w_o)))`, two outputs per tile so each
+/// `x` word is loaded once per two rows (more would spill on ARMv7-M's 13
+/// registers). Arguments as returned by [`bin_args`].
+#[inline(always)]
+fn dots<const XOR: bool>(
+    x: &[u32],
+    w: &[u32],
+    stride: usize,
+    out: &mut [i32],
+    finish: impl Fn(u32) -> i32,
+) {
+    let k = x.len();
+    if k == 0 {
+        out.fill(finish(0));
+        return;
+    }
+    let mut tiles = out.chunks_exact_mut(2);
+    let mut rows = w.chunks_exact(2 * stride);
+    for (o2, w2) in (&mut tiles).zip(&mut rows) {
+        let (r0, r1) = w2.split_at(stride);
+        let (r0, r1) = (&r0[..k], &r1[..k]);
+        let (mut b0, mut b1, mut t0, mut t1, mut pairs) = (0u32, 0u32, 0u32, 0u32, 0);
+        let mut xp = x.chunks_exact(2);
+        let mut p0 = r0.chunks_exact(2);
+        let mut p1 = r1.chunks_exact(2);
+        for ((a, w0), w1) in (&mut xp).zip(&mut p0).zip(&mut p1) {
+            b0 += pair_bytes(op::<XOR>(a[0], w0[0]), op::<XOR>(a[1], w0[1]));
+            b1 += pair_bytes(op::<XOR>(a[0], w1[0]), op::<XOR>(a[1], w1[1]));
+            pairs += 1;
+            if pairs == PAIRS {
+                t0 += fold(b0);
+                t1 += fold(b1);
+                (b0, b1, pairs) = (0, 0, 0);
+            }
+        }
+        if let ([a], [w0], [w1]) = (xp.remainder(), p0.remainder(), p1.remainder()) {
+            b0 += bytes(nibbles(op::<XOR>(*a, *w0)));
+            b1 += bytes(nibbles(op::<XOR>(*a, *w1)));
+        }
+        o2[0] = finish(t0 + fold(b0));
+        o2[1] = finish(t1 + fold(b1));
+    }
+    for (o, row) in tiles
+        .into_remainder()
+        .iter_mut()
+        .zip(rows.remainder().chunks_exact(stride))
+    {
+        *o = finish(row_count::<XOR>(x, row));
+    }
 }
 
 /// See [`super::xor_dots`].
 pub fn xor_dots(x: &[u32], w: &[u32], stride: usize, nbits: usize, out: &mut [i32]) {
     let (x, w, out) = bin_args(x, w, stride, out);
+    if x.len() < SHORT {
+        return scalar::xor_dots_impl(x, w, stride, nbits, out);
+    }
     let nb = nbits as i32;
-    if x.is_empty() {
-        out.fill(nb);
-        return;
-    }
-    for (o, row) in out.iter_mut().zip(w.chunks_exact(stride)) {
-        *o = nb.wrapping_sub((row_count::<true>(x, row) as i32).wrapping_mul(2));
-    }
+    dots::<true>(x, w, stride, out, |pc| {
+        nb.wrapping_sub((pc as i32).wrapping_mul(2))
+    });
 }
 
 /// See [`super::and_dots`].
 pub fn and_dots(x: &[u32], w: &[u32], stride: usize, out: &mut [i32]) {
     let (x, w, out) = bin_args(x, w, stride, out);
-    if x.is_empty() {
-        out.fill(0);
-        return;
+    if x.len() < SHORT {
+        return scalar::and_dots_impl(x, w, stride, out);
     }
     let px = popcount(x) as i32;
-    for (o, row) in out.iter_mut().zip(w.chunks_exact(stride)) {
-        *o = (row_count::<false>(x, row) as i32)
-            .wrapping_mul(2)
-            .wrapping_sub(px);
-    }
+    dots::<false>(x, w, stride, out, |pc| {
+        (pc as i32).wrapping_mul(2).wrapping_sub(px)
+    });
 }
 
 /// See [`super::popcount`].

@@ -14,6 +14,35 @@ use core::arch::x86_64::*;
 
 use super::{bias_at, bias_rows, bin_args, scalar, GemmShape, Kernels, Path};
 
+#[cfg(feature = "avx512")]
+mod avx512;
+
+/// The AVX-512 VPOPCNTDQ set, if built with the `avx512` feature and the
+/// CPU has AVX-512F, VPOPCNTDQ and AVX2.
+pub(super) fn avx512_kernels() -> Option<Kernels> {
+    #[cfg(feature = "avx512")]
+    {
+        avx512::has_avx512().then_some(avx512::AVX512)
+    }
+    #[cfg(not(feature = "avx512"))]
+    {
+        None
+    }
+}
+
+#[cfg(feature = "std")]
+#[cfg_attr(feature = "force-scalar", allow(dead_code))]
+fn has_avx512() -> bool {
+    #[cfg(feature = "avx512")]
+    {
+        avx512::has_avx512()
+    }
+    #[cfg(not(feature = "avx512"))]
+    {
+        false
+    }
+}
+
 // ---------------------------------------------------------------------------
 // Detection and dispatch
 
@@ -67,6 +96,7 @@ pub(super) fn avx2_kernels() -> Option<Kernels> {
 
 /// The best set for this CPU. With `std` the detection runs once and the
 /// choice is cached.
+#[cfg_attr(feature = "force-scalar", allow(dead_code))]
 #[inline]
 pub(super) fn best() -> Kernels {
     #[cfg(feature = "std")]
@@ -75,7 +105,9 @@ pub(super) fn best() -> Kernels {
         static CHOICE: AtomicU8 = AtomicU8::new(0);
         let mut c = CHOICE.load(Ordering::Relaxed);
         if c == 0 {
-            c = if has_avx2() {
+            c = if has_avx512() {
+                4
+            } else if has_avx2() {
                 3
             } else if has_popcnt() {
                 2
@@ -85,6 +117,8 @@ pub(super) fn best() -> Kernels {
             CHOICE.store(c, Ordering::Relaxed);
         }
         match c {
+            #[cfg(feature = "avx512")]
+            4 => avx512::AVX512,
             3 => AVX2,
             2 => POPCNT,
             _ => scalar::KERNELS,
@@ -92,6 +126,10 @@ pub(super) fn best() -> Kernels {
     }
     #[cfg(not(feature = "std"))]
     {
+        #[cfg(feature = "avx512")]
+        if avx512::has_avx512() {
+            return avx512::AVX512;
+        }
         if cfg!(target_feature = "avx2") {
             AVX2
         } else if cfg!(target_feature = "popcnt") {
