@@ -18,6 +18,11 @@
 //! The record was generated on x86_64 (AVX2). To rewrite it after an
 //! intended change of the numerics: `BPT_BLESS=1 cargo test -p bpt-convert
 //! --test determinism` (and say why in the commit).
+//!
+//! Under qemu the default models take minutes (about 8 on this machine);
+//! `BPT_DETERMINISM_MODELS=small.binary,small.fp` restricts the check to
+//! the models named (`small.binary`, `small.fp`, `default.binary`,
+//! `default.fp`).
 
 mod common;
 
@@ -192,10 +197,21 @@ fn descriptors_are_bit_identical_to_the_record() {
     let bless = std::env::var("BPT_BLESS").is_ok_and(|v| v == "1");
     let kernels = bpt_core::kernels::active().path.name();
     let target = format!("{}-{}", std::env::consts::ARCH, std::env::consts::OS);
+    let only = std::env::var("BPT_DETERMINISM_MODELS").ok();
+    let wanted = |name: &str| {
+        only.as_deref()
+            .is_none_or(|o| o.split(',').any(|n| n.trim() == name))
+    };
     let mut all = Map::new();
     for (name, ckpt, precision, clouds) in models() {
-        all.insert(name.to_string(), compute(ckpt, precision, clouds));
+        if bless || wanted(name) {
+            all.insert(name.to_string(), compute(ckpt, precision, clouds));
+        }
     }
+    assert!(
+        !all.is_empty(),
+        "BPT_DETERMINISM_MODELS={only:?} names no model"
+    );
     if bless {
         let record = json!({
             "about": "Exact f32 bit patterns of the fixture descriptors (bpt-convert/tests/determinism.rs). \
