@@ -10,6 +10,12 @@ metadata, the configuration (``bpt_config``, JSON) with the geometry options
 the converter needs. With ``--bpt`` the file is converted with bpt-convert,
 passing those options (``--s1-points ... --s2-k``, ``--fuse-slope``,
 ``--act-threshold``) and ``--precision``.
+
+    python3 models/export.py --runtime-recall models/default.bpt --bench /tmp/bench
+
+computes recall@1 / recall@1% of a blob through the Rust runtime
+(``bpt-convert describe`` on every test submap, PointNetVLAD protocol of
+``pnv_dataset.evaluate_recall``).
 """
 
 from __future__ import annotations
@@ -54,15 +60,45 @@ def export(ckpt, out, bpt=None, precision=None, convert="target/release/bpt-conv
     return cfg
 
 
+def runtime_recall(blob, bench, convert="target/release/bpt-convert", chunk=200):
+    from pnv_dataset import PNVDataset, evaluate_recall
+    ds = PNVDataset(bench)
+    descs, locs = [], []
+    for ents, loc in ds.test_arrays():
+        paths = [os.path.join(ds.root, e.path) for e in ents]
+        got = {}
+        for s in range(0, len(paths), chunk):
+            out = subprocess.run([convert, "describe", blob] + paths[s:s + chunk] + ["--json"],
+                                 check=True, capture_output=True, text=True).stdout
+            for line in out.splitlines():
+                if line.strip():
+                    r = json.loads(line)
+                    got[r["cloud"]] = r["descriptor"]
+        descs.append([got[p] for p in paths])
+        locs.append(loc)
+    r = evaluate_recall(descs, locs, 25.0)
+    r.pop("recall_curve", None)
+    return r
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("ckpt", help="best.pt / last.pt of train.py")
-    ap.add_argument("-o", "--out", required=True, help="safetensors output")
+    ap.add_argument("ckpt", nargs="?", help="best.pt / last.pt of train.py")
+    ap.add_argument("-o", "--out", help="safetensors output")
+    ap.add_argument("--runtime-recall", default=None, metavar="BLOB",
+                    help="recall of BLOB through bpt-convert on --bench's test split")
+    ap.add_argument("--bench", default=None)
     ap.add_argument("--bpt", default=None, help="also convert to this blob")
     ap.add_argument("--precision", choices=("binary", "fp"), default=None,
                     help="blob precision (default: how the checkpoint was trained)")
     ap.add_argument("--convert", default="target/release/bpt-convert")
     a = ap.parse_args(argv)
+    if a.runtime_recall:
+        print(json.dumps({"blob": a.runtime_recall, **runtime_recall(a.runtime_recall, a.bench,
+                                                                        a.convert)}))
+        return 0
+    if not a.ckpt or not a.out:
+        ap.error("ckpt and -o are required")
     export(a.ckpt, a.out, a.bpt, a.precision, a.convert)
     return 0
 

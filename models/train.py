@@ -189,7 +189,13 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (timing)")
-    ap.add_argument("--resume", default=None)
+    ap.add_argument("--qk-init-scale", type=float, default=1.0,
+                    help="scale q_conv's initial weight (binary: 10 makes the attention non-degenerate)")
+    ap.add_argument("--sa-bias-init", type=float, default=None,
+                    help="initial after_norm.bias of every SA block (binary: -1)")
+    ap.add_argument("--resume", default=None, help="last.pt to continue from")
+    ap.add_argument("--schedule-start", default=None,
+                    help="UTC HH:MM the run first started (with --resume: the lr schedule continues)")
     a = ap.parse_args(argv)
 
     torch.set_num_threads(a.threads)
@@ -207,6 +213,21 @@ def main(argv=None):
     log(fh, f"{len(data.usable)} usable training queries of {data.n_train}")
 
     model = BPT(cfg, binary=binary)
+    if a.qk_init_scale != 1.0 or a.sa_bias_init is not None:
+        # Binary attention needs beta_Q^2 * c_qk >> log(n) for the softmax to
+        # be peaked enough that some A >= act_threshold; with PyTorch's default
+        # init it is ~0.3, so A_b = 0, R = 0, x - R >= 0 and trans_conv sees
+        # all +1 (no information, no gradient). A larger q_conv init and a
+        # negative after_norm bias (x does not grow block after block, so
+        # H(x) stays balanced) fix that at the start; the trained function is
+        # still exactly MODEL.md's.
+        with torch.no_grad():
+            for i in range(1, cfg.n_sa + 1):
+                sa = getattr(model.pt_last, f"sa{i}")
+                sa.q_conv.weight.mul_(a.qk_init_scale)
+                if a.sa_bias_init is not None:
+                    sa.after_norm.bias.fill_(a.sa_bias_init)
+        log(fh, f"init: q_conv x{a.qk_init_scale}, after_norm.bias = {a.sa_bias_init}")
     n_par = sum(p.numel() for p in model.parameters())
     log(fh, f"{n_par} parameters")
     opt = torch.optim.Adam(model.parameters(), lr=a.lr)
@@ -227,7 +248,12 @@ def main(argv=None):
             deadline += dt.timedelta(days=1)
 
     t_begin = time.time()
-    span = (deadline - dt.datetime.utcnow()).total_seconds() if deadline is not None else None
+    if a.schedule_start:  # resuming: keep the lr schedule of the first start
+        hh, mm = map(int, a.schedule_start.split(":"))
+        st = dt.datetime.utcnow().replace(hour=hh, minute=mm, second=0, microsecond=0)
+        t_begin -= (dt.datetime.utcnow() - st).total_seconds()
+    span = (deadline - dt.datetime.utcnow()).total_seconds() + (time.time() - t_begin) \
+        if deadline is not None else None
 
     def lr_at(step):
         """Cosine from lr to lr_end over the planned steps, or over the time
