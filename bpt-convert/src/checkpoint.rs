@@ -23,7 +23,7 @@ pub struct Checkpoint {
 
 fn widen(name: &str, dtype: Dtype, data: &[u8]) -> Result<Vec<f32>> {
     let chunks = |n: usize| -> Result<std::slice::ChunksExact<'_, u8>> {
-        if data.len() % n != 0 {
+        if !data.len().is_multiple_of(n) {
             bail!(
                 "tensor `{name}`: data length {} is not a multiple of {n}",
                 data.len()

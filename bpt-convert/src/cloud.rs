@@ -476,7 +476,7 @@ fn parse_raw(
     record: usize,
     scalar: Scalar,
 ) -> Result<Vec<Point>, CloudError> {
-    if bytes.len() % record != 0 {
+    if !bytes.len().is_multiple_of(record) {
         return Err(CloudError::NotMultiple {
             format,
             len: bytes.len(),
@@ -1361,7 +1361,7 @@ mod tests {
     fn npy(version: u8, dict: &str, data: &[u8]) -> Vec<u8> {
         let mut h = dict.as_bytes().to_vec();
         let pre = if version == 1 { 10 } else { 12 };
-        while (pre + h.len() + 1) % 64 != 0 {
+        while !(pre + h.len() + 1).is_multiple_of(64) {
             h.push(b' ');
         }
         h.push(b'\n');

@@ -477,7 +477,7 @@ impl<'a> Blob<'a> {
     /// every section's bounds, alignment and finiteness) and returns the view.
     /// After this, no access through the view can fail or panic.
     pub fn parse(bytes: &'a [u8]) -> Result<Blob<'a>, FormatError> {
-        if bytes.as_ptr() as usize % 4 != 0 {
+        if !(bytes.as_ptr() as usize).is_multiple_of(4) {
             return Err(FormatError::Misaligned);
         }
         let h = parse_header(bytes)?;
@@ -724,43 +724,6 @@ pub fn f16_to_f32(h: u16) -> f32 {
     f32::from_bits(bits)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn record_is_48_bytes() {
-        assert_eq!(RECORD_LEN, 48);
-        assert_eq!(core::mem::size_of::<Header>(), HEADER_LEN);
-    }
-
-    #[test]
-    fn f16_widening() {
-        assert_eq!(f16_to_f32(0x3C00), 1.0);
-        assert_eq!(f16_to_f32(0xC000), -2.0);
-        assert_eq!(f16_to_f32(0x0001), 5.960_464_5e-8);
-        assert_eq!(f16_to_f32(0x7BFF), 65504.0);
-        assert!(f16_to_f32(0x7C00).is_infinite());
-        assert_eq!(f16_to_f32(0x8000).to_bits(), 0x8000_0000);
-    }
-
-    #[test]
-    fn layer_order_default() {
-        let c = ModelConfig::DEFAULT;
-        assert_eq!(layer_count(&c), 8 + 12 + 2);
-        assert_eq!(expected_layer(&c, 8), Some((LayerKind::SaQ, 0, 256, 64)));
-        assert_eq!(
-            expected_layer(&c, 20),
-            Some((LayerKind::Fuse, 0, 1280, 1024))
-        );
-        assert_eq!(
-            expected_layer(&c, 21),
-            Some((LayerKind::Head, 0, 1024, 256))
-        );
-        assert_eq!(expected_layer(&c, 22), None);
-    }
-}
-
 impl<'a> Blob<'a> {
     /// The layer table of this (validated) blob.
     pub fn records(&self) -> &'a [LayerRecord] {
@@ -802,4 +765,41 @@ pub fn layer_name(kind: u8, block: u8) -> (&'static str, Option<u8>) {
             None
         },
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn record_is_48_bytes() {
+        assert_eq!(RECORD_LEN, 48);
+        assert_eq!(core::mem::size_of::<Header>(), HEADER_LEN);
+    }
+
+    #[test]
+    fn f16_widening() {
+        assert_eq!(f16_to_f32(0x3C00), 1.0);
+        assert_eq!(f16_to_f32(0xC000), -2.0);
+        assert_eq!(f16_to_f32(0x0001), 5.960_464_5e-8);
+        assert_eq!(f16_to_f32(0x7BFF), 65504.0);
+        assert!(f16_to_f32(0x7C00).is_infinite());
+        assert_eq!(f16_to_f32(0x8000).to_bits(), 0x8000_0000);
+    }
+
+    #[test]
+    fn layer_order_default() {
+        let c = ModelConfig::DEFAULT;
+        assert_eq!(layer_count(&c), 8 + 12 + 2);
+        assert_eq!(expected_layer(&c, 8), Some((LayerKind::SaQ, 0, 256, 64)));
+        assert_eq!(
+            expected_layer(&c, 20),
+            Some((LayerKind::Fuse, 0, 1280, 1024))
+        );
+        assert_eq!(
+            expected_layer(&c, 21),
+            Some((LayerKind::Head, 0, 1024, 256))
+        );
+        assert_eq!(expected_layer(&c, 22), None);
+    }
 }

@@ -172,6 +172,7 @@ impl<'a> Model<'a> {
 
     /// The pipeline, once for counting (`c` counting, no computation) and once
     /// for real: the same carving sequence both times.
+    #[allow(clippy::too_many_arguments)]
     fn pipeline(
         &self,
         c: &mut Carver<'_>,

@@ -281,7 +281,7 @@ fn binary(
         for &n in &OUTPUTS {
             case += 1;
             let off = (case % 2) as usize;
-            let nbits = if stride == 0 || case % 3 != 0 {
+            let nbits = if stride == 0 || !case.is_multiple_of(3) {
                 stride * 32
             } else {
                 stride * 32 - 1 - rng.below(31)
