@@ -223,7 +223,7 @@ pub fn parse_poses(text: &str) -> Result<PoseTrack> {
             (PoseFormat::Matrix4, poses, None)
         }
         4 => {
-            if rows.len() % 4 != 0 {
+            if !rows.len().is_multiple_of(4) {
                 bail!(
                     "{} rows of 4 values: not a whole number of 4x4 matrices",
                     rows.len()
