@@ -16,11 +16,13 @@
 //!
 //! Submaps in the PointNetVLAD layout are centred on their mean and scaled
 //! into [-1, 1], and have no ground and no sensor height. Both descriptors
-//! therefore use each submap's own extent: Scan Context's maximum radius is
-//! the largest horizontal distance of a point from the centre, and heights
-//! are measured from the lowest point of the submap (so an occupied cell is
-//! `>= 0` and an empty cell is `0`, as in the paper where heights are above
-//! the ground).
+//! therefore use the submap's own frame and extent: the polar grid is
+//! centred at the submap origin (its mean, not the sensor), Scan Context's
+//! maximum radius is the normalisation bound 1 (points beyond it, in the
+//! corners of the [-1, 1] square, fall in the last ring), M2DP's is the
+//! farthest point, and heights are measured from the lowest point of the
+//! submap (so an occupied cell is `> 0` almost always and an empty cell is
+//! `0`, as in the paper where heights are above the ground).
 
 /// A Scan Context descriptor.
 #[derive(Clone, Debug, PartialEq)]
@@ -44,17 +46,34 @@ pub struct ScanContext {
 pub const SC_RINGS: usize = 20;
 /// Sectors of the paper's configuration.
 pub const SC_SECTORS: usize = 60;
+/// Maximum radius of [`ScanContext::new`], in submap units: the bound of
+/// the PointNetVLAD normalisation (1 = 25 m on the bpt benchmark; the
+/// paper's 80 m sensor range has no meaning after the normalisation).
+pub const SC_MAX_RADIUS: f64 = 1.0;
 
 impl ScanContext {
-    /// Scan Context of `points` with the paper's 20 rings x 60 sectors.
+    /// Scan Context of a normalised submap (coordinates in [-1, 1]) with the
+    /// paper's 20 rings x 60 sectors out to radius [`SC_MAX_RADIUS`] = 1.
     pub fn new(points: &[[f32; 3]]) -> ScanContext {
-        Self::with_size(points, SC_RINGS, SC_SECTORS)
+        Self::with_params(points, SC_RINGS, SC_SECTORS, Some(SC_MAX_RADIUS))
     }
 
     /// Scan Context with `rings x sectors` cells, centred at the origin of
-    /// the cloud's frame; the maximum radius is the largest horizontal
-    /// distance of a point from the origin.
+    /// the cloud's frame, out to the largest horizontal distance of a point
+    /// from the origin (each cloud its own radius).
     pub fn with_size(points: &[[f32; 3]], rings: usize, sectors: usize) -> ScanContext {
+        Self::with_params(points, rings, sectors, None)
+    }
+
+    /// Scan Context with `rings x sectors` cells out to `max_radius` (in the
+    /// cloud's units; points beyond fall in the last ring), or out to the
+    /// largest horizontal distance of a point when `None`.
+    pub fn with_params(
+        points: &[[f32; 3]],
+        rings: usize,
+        sectors: usize,
+        max_radius: Option<f64>,
+    ) -> ScanContext {
         assert!(
             rings > 0 && sectors > 0,
             "Scan Context needs rings, sectors > 0"
@@ -66,6 +85,9 @@ impl ScanContext {
         for p in finite.clone() {
             r_max = r_max.max((p[0] as f64).hypot(p[1] as f64));
             z_min = z_min.min(p[2] as f64);
+        }
+        if let Some(r) = max_radius {
+            r_max = r;
         }
         if r_max > 0.0 {
             for p in finite {
