@@ -343,7 +343,13 @@ fn cmd_describe(
             }
             desc = reference::describe(model.blob(), &points);
         } else {
-            let need = model.arena_bytes(points.len());
+            // The fast plan (same result) while its tables stay modest.
+            let fast = model.arena_bytes_fast(points.len());
+            let need = if fast <= 256 << 20 {
+                fast
+            } else {
+                model.arena_bytes(points.len())
+            };
             if arena.len() < need {
                 arena.resize(need, 0);
             }

@@ -763,7 +763,11 @@ fn describe_rejects_damaged_clouds() {
         let n = 1 + rng.below(4000);
         let g = rng.bytes(n);
         // 24 * k random bytes may be a valid PointNetVLAD cloud; keep it odd.
-        let g = if g.len() % 8 == 0 { g[1..].to_vec() } else { g };
+        let g = if g.len().is_multiple_of(8) {
+            g[1..].to_vec()
+        } else {
+            g
+        };
         must_fail(
             &mut add,
             format!("{} random bytes as .{ext}", g.len()),
