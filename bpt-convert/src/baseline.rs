@@ -36,6 +36,8 @@ pub struct ScanContext {
     pub grid: Vec<f32>,
     /// Mean of each ring (rotation invariant), for candidate pre-search.
     pub ring_key: Vec<f32>,
+    /// Mean of each sector (column), for the fast shift estimate.
+    pub sector_key: Vec<f32>,
     /// Each column (sector) divided by its L2 norm; zero columns stay zero.
     unit_cols: Vec<f32>,
     /// Which columns are non-empty.
@@ -108,6 +110,9 @@ impl ScanContext {
                 }
             }
         }
+        let sector_key = (0..sectors)
+            .map(|c| (0..rings).map(|r| grid[r * sectors + c]).sum::<f32>() / rings as f32)
+            .collect();
         let ring_key = (0..rings)
             .map(|r| grid[r * sectors..(r + 1) * sectors].iter().sum::<f32>() / sectors as f32)
             .collect();
@@ -131,6 +136,7 @@ impl ScanContext {
             sectors,
             grid,
             ring_key,
+            sector_key,
             unit_cols,
             nonzero_col,
         }
@@ -142,13 +148,51 @@ impl ScanContext {
     /// distance in `[0, 2]` (`1` when no column pair is non-empty in both).
     /// `other` shifted by `shift` sectors is aligned with `self`.
     pub fn distance(&self, other: &ScanContext) -> (f32, usize) {
+        self.check_size(other);
+        self.best_of_shifts(other, 0..self.sectors)
+    }
+
+    /// The distance of the authors' reference implementation: the column
+    /// shift is first estimated by aligning the sector keys (the mean of
+    /// each column), then [`distance`](Self::distance)'s expression is
+    /// minimised over that shift +- `round(0.05 * sectors)` (3 of 60,
+    /// `SEARCH_RATIO = 0.1`) only. About 8 times cheaper; at least
+    /// [`distance`](Self::distance).
+    pub fn distance_fast(&self, other: &ScanContext) -> (f32, usize) {
+        self.check_size(other);
+        let ns = self.sectors;
+        let mut best = (f32::INFINITY, 0usize);
+        for shift in 0..ns {
+            let d: f32 = (0..ns)
+                .map(|j| {
+                    let e = self.sector_key[j] - other.sector_key[(j + shift) % ns];
+                    e * e
+                })
+                .sum();
+            if d < best.0 {
+                best = (d, shift);
+            }
+        }
+        let w = ((0.05 * ns as f64).round() as usize).min(ns / 2);
+        let shifts = (0..=2 * w).map(|k| (best.1 + ns + k - w) % ns);
+        self.best_of_shifts(other, shifts)
+    }
+
+    fn check_size(&self, other: &ScanContext) {
         assert!(
             self.rings == other.rings && self.sectors == other.sectors,
             "Scan Contexts of different sizes"
         );
+    }
+
+    fn best_of_shifts(
+        &self,
+        other: &ScanContext,
+        shifts: impl Iterator<Item = usize>,
+    ) -> (f32, usize) {
         let (nr, ns) = (self.rings, self.sectors);
         let mut best = (f32::INFINITY, 0usize);
-        for shift in 0..ns {
+        for shift in shifts {
             let mut sum = 0f32;
             let mut n = 0usize;
             for j in 0..ns {

@@ -144,10 +144,16 @@ pub struct EvalArgs {
     /// Positive radius, metres.
     #[arg(long, default_value_t = 25.0)]
     pub positive_radius: f64,
-    /// Scan Context: rank only the this many nearest by ring key, then
-    /// re-rank them by the full distance (0 = exhaustive, the default).
-    #[arg(long, default_value_t = 0)]
+    /// Scan Context: re-rank only the this many nearest by ring key with
+    /// the full distance, the rest in ring-key order (the authors' code
+    /// uses 10; 0 = rank the whole database by the full distance).
+    #[arg(long, default_value_t = 10)]
     pub sc_candidates: usize,
+    /// Scan Context: minimise over all 60 column shifts (the paper's eq. 6
+    /// literally) instead of +-3 sectors around the shift estimated from the
+    /// sector keys (the authors' code).
+    #[arg(long)]
+    pub sc_all_shifts: bool,
 }
 
 /// One submap of a run.
@@ -970,29 +976,39 @@ pub fn positions(ds: &Dataset) -> Vec<RunPositions> {
         .collect()
 }
 
-/// Evaluates Scan Context descriptors: exhaustive, or with a ring-key
-/// shortlist of `candidates` entries re-ranked by the full distance.
+/// Evaluates Scan Context descriptors: the whole database ranked by the
+/// full distance (`candidates == 0`), or a ring-key shortlist of
+/// `candidates` entries re-ranked by it, followed by the rest in ring-key
+/// order; `fast` uses [`ScanContext::distance_fast`].
 pub fn evaluate_scan_context(
     ds: &Dataset,
     sc: &[Vec<ScanContext>],
     radius: f64,
     candidates: usize,
+    fast: bool,
     threads: usize,
 ) -> Recall {
     let pos = positions(ds);
+    let dist = |a: &ScanContext, b: &ScanContext| {
+        if fast {
+            a.distance_fast(b).0
+        } else {
+            a.distance(b).0
+        }
+    };
     evaluate_ranked(
         &pos,
         |qr, q, dr| {
             let qd = &sc[qr][ds.runs[qr].queries[q]];
             let db = &sc[dr];
             if candidates == 0 || candidates >= db.len() {
-                let d: Vec<f32> = db.iter().map(|c| qd.distance(c).0).collect();
+                let d: Vec<f32> = db.iter().map(|c| dist(qd, c)).collect();
                 rank_by(&d, db.len())
             } else {
                 let rk: Vec<f32> = db.iter().map(|c| qd.ring_key_distance(c)).collect();
                 let order = rank_by(&rk, db.len());
                 let (head, tail) = order.split_at(candidates);
-                let d: Vec<f32> = head.iter().map(|&i| qd.distance(&db[i]).0).collect();
+                let d: Vec<f32> = head.iter().map(|&i| dist(qd, &db[i])).collect();
                 let mut out: Vec<usize> =
                     rank_by(&d, d.len()).into_iter().map(|k| head[k]).collect();
                 out.extend_from_slice(tail);
@@ -1159,6 +1175,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             sc,
             args.positive_radius,
             args.sc_candidates,
+            !args.sc_all_shifts,
             threads,
         )),
         Some(BaselineDescs::M2dp(v)) => {
@@ -1199,6 +1216,14 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                 let mut bj = b.to_json();
                 if let serde_json::Value::Object(bm) = &mut bj {
                     bm.insert("name".into(), json!(args.baseline.name()));
+                    if args.baseline == BaselineKind::ScanContext {
+                        bm.insert(
+                            "options".into(),
+                            json!({"rings": baseline::SC_RINGS, "sectors": baseline::SC_SECTORS,
+                                   "max_radius": baseline::SC_MAX_RADIUS,
+                                   "candidates": args.sc_candidates, "all_shifts": args.sc_all_shifts}),
+                        );
+                    }
                     bm.insert(
                         "ms_per_descriptor".into(),
                         json!((ms(d.baseline_time, d.count) * 1e3).round() / 1e3),

@@ -460,6 +460,8 @@ fn scan_context_is_rotation_invariant() {
         let (d, s) = sa.distance(&r);
         assert!(d < 0.02, "rotation {deg}: distance {d}");
         assert_eq!(s, shift, "rotation {deg}");
+        let (df, sf) = sa.distance_fast(&r);
+        assert!(df >= d && df < 0.02 && sf == shift, "fast: {df} {sf}");
         assert!((sa.ring_key_distance(&r)).abs() < 1e-3);
     }
     // Any angle: close to zero, far below another place.
