@@ -36,7 +36,15 @@ const IMAGES: &[&str] = &[
     "fault-m4",
     "selftest-m4",
     "selftest-m0",
+    "submap-m4",
 ];
+
+/// Model that describes the `submap-m4` image's submap (its blob and arena
+/// come from `gen::MODEL`).
+const SUBMAP_MODEL: &str = "default";
+
+/// Bytes painted past the submap scratch, checked untouched after the build.
+const SCRATCH_GUARD: usize = 4096;
 
 fn main() {
     let manifest = PathBuf::from(env::var("CARGO_MANIFEST_DIR").unwrap());
@@ -77,6 +85,7 @@ fn main() {
     for model in MODELS {
         src += &gen_model(model, &gen_dir, &out);
     }
+    src += &gen_submap(&gen_dir, &out);
     fs::write(out.join("gen.rs"), src).unwrap();
 }
 
@@ -140,7 +149,7 @@ fn gen_model(model: &str, gen_dir: &Path, out: &Path) -> String {
         .unwrap();
         writeln!(
             clouds,
-            "        Cloud {{ name: {name:?}, n_points: {n}, points: POINTS_{i}, arena_bytes: {arena}, expected: &EXPECTED_{i} }},"
+            "        Cloud {{ name: {name:?}, n_points: {n}, points: &POINTS_{i}.0, arena_bytes: {arena}, expected: &EXPECTED_{i} }},"
         )
         .unwrap();
         count += 1;
@@ -156,8 +165,185 @@ fn gen_model(model: &str, gen_dir: &Path, out: &Path) -> String {
          /// Largest `arena_bytes` over the clouds (host build of bpt-rt).\n    pub const ARENA_BYTES: usize = {max_arena};\n    \
          /// Static arena: the largest arena plus a painted guard.\n    \
          pub static ARENA: ArenaCell<{cap}> = ArenaCell::new();\n{statics}    \
-         /// The clouds with their host descriptors.\n    pub static CLOUDS: [Cloud; {count}] = [\n{clouds}    ];\n}}\n",
+         /// The clouds with their host descriptors.\n    pub static CLOUDS: [Cloud<'static>; {count}] = [\n{clouds}    ];\n}}\n",
         blob.len()
+    )
+}
+
+/// `pub mod submap` for the `submap-m4` image, from run.sh's
+/// `submap.args` (the argv it gave `bpt-convert submap`: the raw scan, then
+/// `--flag value` pairs, one item a line), the host submap `submap.npy` and
+/// `submap.jsonl` (`bpt-convert describe` of that submap with
+/// [`SUBMAP_MODEL`]).
+///
+/// The `SubmapConfig` is parsed here from the same argv, and checked: the
+/// host build of `bpt_rt::submap` run with it on the raw scan must give
+/// `submap.npy` bit for bit, so the image cannot use another configuration
+/// than `bpt-convert` did.
+fn gen_submap(gen_dir: &Path, out: &Path) -> String {
+    use bpt_rt::submap::{submap_from_points, submap_scratch_bytes, SubmapConfig};
+    let args_path = gen_dir.join("submap.args");
+    let npy_path = gen_dir.join("submap.npy");
+    let jsonl_path = gen_dir.join("submap.jsonl");
+    for p in [&args_path, &npy_path, &jsonl_path] {
+        println!("cargo:rerun-if-changed={}", p.display());
+    }
+    let args = fs::read_to_string(&args_path).unwrap_or_else(|e| {
+        panic!(
+            "{}: {e} (run `bash tests/firmware/run.sh`, or set BPT_FW_GEN to its output)",
+            args_path.display()
+        )
+    });
+    let args: Vec<&str> = args.lines().filter(|l| !l.is_empty()).collect();
+    let scan = PathBuf::from(args[0]);
+    println!("cargo:rerun-if-changed={}", scan.display());
+    let mut cfg = SubmapConfig::DEFAULT;
+    let mut fields = Vec::new();
+    let mut it = args[1..].iter();
+    while let Some(&flag) = it.next() {
+        let v = *it
+            .next()
+            .unwrap_or_else(|| panic!("submap.args: {flag} without a value"));
+        let int = |v: &str| -> usize { v.parse().unwrap_or_else(|e| panic!("{flag} {v}: {e}")) };
+        let real = |v: &str| -> f32 { v.parse().unwrap_or_else(|e| panic!("{flag} {v}: {e}")) };
+        let bits = |x: f32| format!("f32::from_bits({:#010x})", x.to_bits());
+        let (field, value) = match flag {
+            "--n" => {
+                cfg.n_points = int(v);
+                ("n_points", cfg.n_points.to_string())
+            }
+            "--max-voxels" => {
+                cfg.max_voxels = int(v);
+                ("max_voxels", cfg.max_voxels.to_string())
+            }
+            "--voxel-size" => {
+                cfg.voxel_size = real(v);
+                ("voxel_size", bits(cfg.voxel_size))
+            }
+            "--range-min" => {
+                cfg.range_min = real(v);
+                ("range_min", bits(cfg.range_min))
+            }
+            "--range-max" => {
+                cfg.range_max = real(v);
+                ("range_max", bits(cfg.range_max))
+            }
+            "--z-min" => {
+                cfg.z_min = real(v);
+                ("z_min", bits(cfg.z_min))
+            }
+            "--z-max" => {
+                cfg.z_max = real(v);
+                ("z_max", bits(cfg.z_max))
+            }
+            _ => panic!(
+                "submap.args: build.rs does not translate {flag} into a SubmapConfig (add it here)"
+            ),
+        };
+        fields.push(format!("{field}: {value}, "));
+    }
+    cfg.validate()
+        .unwrap_or_else(|e| panic!("{}: {e}", args_path.display()));
+
+    // The raw scan as the device gets it: f32 xyz, NaN returns kept.
+    let raw = read_npy_xyz(&scan);
+    let pts: &[[f32; 3]] = bytemuck::cast_slice(&raw);
+    let non_finite = pts
+        .iter()
+        .filter(|p| p.iter().any(|v| !v.is_finite()))
+        .count();
+    let scratch_bytes = submap_scratch_bytes(&cfg);
+    let mut scratch = vec![0u8; scratch_bytes];
+    let mut host = vec![[0f32; 3]; cfg.n_points];
+    let stats = submap_from_points(&cfg, &mut scratch, pts, &mut host)
+        .unwrap_or_else(|e| panic!("{}: submap: {e}", scan.display()));
+    // The NaN returns are in the embedded scan, for the device to drop.
+    assert!(
+        non_finite > 0 && stats.non_finite == non_finite as u64,
+        "{}: {non_finite} non-finite rows, the builder dropped {}",
+        scan.display(),
+        stats.non_finite
+    );
+    let cli = read_npy_xyz(&npy_path);
+    let host_flat: &[f32] = bytemuck::cast_slice(&host);
+    assert!(
+        cli.len() == host_flat.len()
+            && cli
+                .iter()
+                .zip(host_flat)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+        "{}: bpt-convert submap differs from bpt_rt::submap with the config parsed from {}",
+        npy_path.display(),
+        args_path.display()
+    );
+    let raw_bytes: Vec<u8> = raw.iter().flat_map(|v| v.to_le_bytes()).collect();
+    fs::write(out.join("submap_scan.xyz"), raw_bytes).unwrap();
+    let host_bytes: Vec<u8> = host_flat.iter().flat_map(|v| v.to_le_bytes()).collect();
+    fs::write(out.join("submap_points.xyz"), host_bytes).unwrap();
+
+    // The descriptor of the host submap, and the model's arena for it.
+    let jsonl =
+        fs::read_to_string(&jsonl_path).unwrap_or_else(|e| panic!("{}: {e}", jsonl_path.display()));
+    let line = jsonl
+        .lines()
+        .find(|l| !l.trim().is_empty())
+        .expect("submap.jsonl: empty");
+    let v: serde_json::Value = serde_json::from_str(line).expect("submap.jsonl: JSON");
+    let desc: Vec<String> = v["descriptor"]
+        .as_array()
+        .expect("descriptor array")
+        .iter()
+        .map(|x| {
+            format!(
+                "f32::from_bits({:#010x})",
+                (x.as_f64().expect("value") as f32).to_bits()
+            )
+        })
+        .collect();
+    let blob = fs::read(gen_dir.join(format!("{SUBMAP_MODEL}.bpt"))).expect("submap model blob");
+    let mut words = vec![0u32; blob.len().div_ceil(4)];
+    bytemuck::cast_slice_mut::<u32, u8>(&mut words)[..blob.len()].copy_from_slice(&blob);
+    let model_rt =
+        bpt_rt::Model::from_bytes(&bytemuck::cast_slice::<u32, u8>(&words)[..blob.len()])
+            .expect("submap model blob");
+    assert_eq!(
+        desc.len(),
+        model_rt.d_out(),
+        "submap.jsonl: descriptor length"
+    );
+    let arena = model_rt.arena_bytes(cfg.n_points);
+    let scan_name = scan.file_stem().unwrap().to_string_lossy().into_owned();
+    let cap = (scratch_bytes + SCRATCH_GUARD).next_multiple_of(16);
+    format!(
+        "/// Image `submap-m4`: raw scan `{scan_name}`, `SubmapConfig` of run.sh's `submap.args`.\n\
+         pub mod submap {{\n    \
+         use crate::{{Aligned, ArenaCell}};\n    \
+         use bpt_rt::submap::SubmapConfig;\n    \
+         /// Model describing the submap.\n    pub use super::{SUBMAP_MODEL} as model;\n    \
+         /// File stem of the raw scan.\n    pub const SCAN_NAME: &str = {scan_name:?};\n    \
+         /// Raw points in the scan (NaN returns included).\n    pub const SCAN_POINTS: usize = {};\n    \
+         /// Of them, non-finite (no-echo returns).\n    pub const SCAN_NON_FINITE: usize = {non_finite};\n    \
+         /// The configuration `bpt-convert submap` used.\n    \
+         pub const CFG: SubmapConfig = SubmapConfig {{ {}..SubmapConfig::DEFAULT }};\n    \
+         /// `submap_scratch_bytes(&CFG)` on the host.\n    pub const SCRATCH_BYTES: usize = {scratch_bytes};\n    \
+         /// Static scratch: `SCRATCH_BYTES` plus a painted guard.\n    \
+         pub static SCRATCH: ArenaCell<{cap}> = ArenaCell::new();\n    \
+         /// The device's submap (`12 * n_points` bytes).\n    \
+         pub static OUT: ArenaCell<{}> = ArenaCell::new();\n    \
+         /// The raw scan, little-endian f32 xyz.\n    \
+         pub static SCAN: &Aligned<[u8]> = &Aligned(*include_bytes!(concat!(env!(\"OUT_DIR\"), \"/submap_scan.xyz\")));\n    \
+         /// The host's submap (`bpt-convert submap`), little-endian f32 xyz.\n    \
+         pub static POINTS: &Aligned<[u8]> = &Aligned(*include_bytes!(concat!(env!(\"OUT_DIR\"), \"/submap_points.xyz\")));\n    \
+         /// The host's statistics, `{{:?}}`-formatted.\n    pub const STATS: &str = {:?};\n    \
+         /// `Model::arena_bytes(n_points)` on the host.\n    pub const ARENA_BYTES: usize = {arena};\n    \
+         /// `bpt-convert describe` of the host's submap.\n    \
+         pub static EXPECTED: [f32; {}] = [{}];\n}}\n",
+        pts.len(),
+        fields.concat(),
+        12 * cfg.n_points,
+        format!("{stats:?}"),
+        desc.len(),
+        desc.join(", ")
     )
 }
 

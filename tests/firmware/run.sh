@@ -15,6 +15,12 @@ FW=$ROOT/tests/firmware
 GEN=${BPT_FW_GEN:-$FW/target/gen}
 CLOUDS=$ROOT/tests/fixtures/clouds
 CKPT=$ROOT/tests/fixtures/ckpt
+# submap-m4: a real raw scan (Ouster OS-1-32, 32 x 1024, NaN = no return;
+# tests/fixtures/real/LICENSE-NOTICE.md) and the `bpt-convert submap` options.
+# build.rs parses the same list into the image's SubmapConfig (and checks it
+# reproduces submap.npy), so this is the one place the configuration lives.
+SUBMAP_SCAN=$ROOT/tests/fixtures/real/os1_32_g.npy
+SUBMAP_OPTS=(--n 4096 --max-voxels 8192 --voxel-size 0.25)
 export CARGO_TERM_COLOR=never
 t_start=$(date +%s)
 
@@ -32,6 +38,7 @@ IMAGES=(
   "fault-m4    thumbv7em-none-eabihf  mps2-an386  cortex-m4  60"
   "selftest-m4 thumbv7em-none-eabihf  mps2-an386  cortex-m4  300"
   "selftest-m0 thumbv6m-none-eabi     mps2-an385  cortex-m3  600"
+  "submap-m4   thumbv7em-none-eabihf  mps2-an386  cortex-m4  600"
 )
 # fault-m4 must fail: it checks that a HardFault is reported and exits 1.
 EXPECT_FAIL=" fault-m4 "
@@ -70,6 +77,13 @@ mkdir -p "$GEN"
   >"$GEN/small.jsonl.tmp" && mv "$GEN/small.jsonl.tmp" "$GEN/small.jsonl" || die "describing small"
 "$CONVERT" describe "$GEN/default.bpt" --json "$CLOUDS/uniform_4096.npy" "$CLOUDS/scene_4096.npy" \
   >"$GEN/default.jsonl.tmp" && mv "$GEN/default.jsonl.tmp" "$GEN/default.jsonl" || die "describing default"
+# The host submap of the raw scan, its statistics and its descriptor; the argv
+# for build.rs one item a line (the scan first).
+printf '%s\n' "$SUBMAP_SCAN" "${SUBMAP_OPTS[@]}" >"$GEN/submap.args"
+"$CONVERT" submap "$SUBMAP_SCAN" "${SUBMAP_OPTS[@]}" -o "$GEN/submap.npy" --json \
+  >"$GEN/submap.json" 2>/dev/null || die "building the host submap"
+"$CONVERT" describe "$GEN/default.bpt" --json "$GEN/submap.npy" \
+  >"$GEN/submap.jsonl.tmp" && mv "$GEN/submap.jsonl.tmp" "$GEN/submap.jsonl" || die "describing the submap"
 
 failed=()
 passed=0

@@ -5,6 +5,8 @@
 //! in a static arena, compares the descriptors with the host's, prints its
 //! figures over semihosting, one `name: value` per line, and exits 0 (pass) or
 //! 1 (fail, fault or panic). `docs/FIRMWARE.md` explains the figures.
+//! Image `submap-m4` ([`run_submap`]) first builds its cloud on the device
+//! from a raw scan with [`bpt_rt::submap`] and checks it against the host's.
 //!
 //! | figure | how |
 //! |---|---|
@@ -19,6 +21,7 @@
 
 pub mod hw;
 
+use bpt_rt::submap::{submap_scratch_bytes, SubmapBuilder, SubmapConfig, SubmapError, SubmapStats};
 use bpt_rt::{Model, Stage};
 use cortex_m_semihosting::hprintln;
 
@@ -29,17 +32,45 @@ pub use hw::ArenaCell;
 #[repr(C, align(16))]
 pub struct Aligned<T: ?Sized>(pub T);
 
-/// One embedded cloud and what the host computed for it.
-pub struct Cloud {
+/// One cloud (embedded, or built on the device) and what the host computed
+/// for it.
+pub struct Cloud<'a> {
     /// File stem of the cloud.
-    pub name: &'static str,
+    pub name: &'a str,
     /// Number of points.
     pub n_points: usize,
-    /// The points, little-endian f32 xyz.
-    pub points: &'static Aligned<[u8]>,
+    /// The points, little-endian f32 xyz (4-byte aligned).
+    pub points: &'a [u8],
     /// `Model::arena_bytes(n_points)` from the host build of bpt-rt.
     pub arena_bytes: usize,
     /// The descriptor from `bpt-convert describe --json`.
+    pub expected: &'a [f32],
+}
+
+/// A raw scan to turn into the network input on the device
+/// ([`bpt_rt::submap`]) before describing it (image `submap-m4`).
+pub struct Submap {
+    /// The configuration `bpt-convert submap` used on the host.
+    pub cfg: SubmapConfig,
+    /// File stem of the scan.
+    pub scan_name: &'static str,
+    /// The raw scan, little-endian f32 xyz, NaN returns included.
+    pub scan: &'static Aligned<[u8]>,
+    /// Points per `push`, as a driver would deliver them.
+    pub chunk_points: usize,
+    /// `submap_scratch_bytes(&cfg)` on the host.
+    pub scratch_bytes: usize,
+    /// Static scratch (at least `scratch_bytes`, plus a guard).
+    pub scratch: Option<&'static mut [u8]>,
+    /// Static output buffer, `12 * n_points` bytes.
+    pub out: Option<&'static mut [u8]>,
+    /// The host's submap, little-endian f32 xyz.
+    pub expected_points: &'static Aligned<[u8]>,
+    /// The host's `SubmapStats`, `{:?}`-formatted.
+    pub expected_stats: &'static str,
+    /// `Model::arena_bytes(n_points)` on the host.
+    pub arena_bytes: usize,
+    /// The host descriptor of the host's submap.
     pub expected: &'static [f32],
 }
 
@@ -65,7 +96,7 @@ pub struct Image<'a> {
     /// The model blob.
     pub blob: &'static Aligned<[u8]>,
     /// Clouds with their host descriptors.
-    pub clouds: &'a [Cloud],
+    pub clouds: &'a [Cloud<'a>],
     /// The static arena (at least the largest `arena_bytes`, plus a guard).
     pub arena: Option<&'static mut [u8]>,
     /// Descriptor buffer (`d_out` floats).
@@ -90,6 +121,20 @@ fn load(blob: &'static [u8]) -> Result<Model<'static>, bpt_rt::Error> {
 
 /// Runs the image: checks, describes every cloud, prints the figures, exits.
 pub fn run(image: Image<'_>) -> ! {
+    run_impl(image, None)
+}
+
+/// [`run`], but first builds a submap of the raw scan on the device
+/// (`bpt_rt::submap`), compares it with the host's, and describes it before
+/// the clouds.
+pub fn run_submap(image: Image<'_>, submap: Submap) -> ! {
+    run_impl(image, Some(submap))
+}
+
+/// Inlined into [`run`] and [`run_submap`], so the images without a submap
+/// link none of the builder.
+#[inline(always)]
+fn run_impl(image: Image<'_>, submap_step: Option<Submap>) -> ! {
     let Some(p) = cortex_m::Peripherals::take() else {
         fail!("core peripherals already taken")
     };
@@ -153,14 +198,25 @@ pub fn run(image: Image<'_>) -> ! {
         );
     }
 
+    let mut ok = true;
+    let mut submap_figures = None;
+    let submap_cloud = match submap_step {
+        Some(s) => {
+            let (cloud, figures) = submap(s, &clock, &mut low_water);
+            ok &= figures.ok;
+            submap_figures = Some(figures);
+            Some(cloud)
+        }
+        None => None,
+    };
+
     let mut max_instr = 0u64;
     let mut max_err = 0f64;
     let mut max_arena = 0usize;
     let mut max_touched = 0usize;
     let mut describe_stack = 0usize;
-    let mut ok = true;
-    for cloud in image.clouds {
-        let points: &[[f32; 3]] = match bytemuck::try_cast_slice(&cloud.points.0) {
+    for cloud in submap_cloud.iter().chain(image.clouds) {
+        let points: &[[f32; 3]] = match bytemuck::try_cast_slice(cloud.points) {
             Ok(p) => p,
             Err(e) => fail!("{}: points: {e:?}", cloud.name),
         };
@@ -284,12 +340,227 @@ pub fn run(image: Image<'_>) -> ! {
     hprintln!("blob_bytes: {}", image.blob.0.len());
     hprintln!("ram_static_bytes: {}", layout.ram_static);
     hprintln!("max_rel_err: {max_err:.3e}");
+    if let Some(f) = submap_figures {
+        hprintln!("submap_scratch_bytes: {}", f.scratch_bytes);
+        hprintln!("submap_scratch_touched: {}", f.scratch_touched);
+        hprintln!("submap_scratch_static: {}", f.scratch_static);
+        hprintln!("submap_out_bytes: {}", f.out_bytes);
+        hprintln!("submap_instructions: {}", f.push + f.finish);
+        hprintln!("submap_instructions_push: {}", f.push);
+        hprintln!("submap_instructions_finish: {}", f.finish);
+        hprintln!("submap_stack_bytes: {}", f.stack);
+        hprintln!("submap_bits_differ: {}", f.bits_differ);
+        hprintln!("submap_max_abs_diff: {:.3e}", f.max_abs_diff);
+        hprintln!(
+            "submap_stats_match: {}",
+            if f.stats_match { "yes" } else { "NO" }
+        );
+    }
     if !ok {
         fail!(
-            "{}: a descriptor differs from the host's by more than {MAX_REL_ERR:e}",
+            "{}: a submap or a descriptor differs from the host's (descriptors: by more than {MAX_REL_ERR:e})",
             image.name
         );
     }
     hprintln!("result: PASS");
     hw::pass_exit()
+}
+
+/// What [`submap`] measured.
+struct SubmapFigures {
+    ok: bool,
+    scratch_bytes: usize,
+    scratch_touched: usize,
+    scratch_static: usize,
+    out_bytes: usize,
+    push: u64,
+    finish: u64,
+    stack: usize,
+    bits_differ: usize,
+    max_abs_diff: f64,
+    stats_match: bool,
+}
+
+/// Byte the submap scratch is painted with before the build.
+const SCRATCH_PAINT: u8 = 0x5a;
+
+/// The builder run, in a frame of its own (its stack is measured): `new`,
+/// the scan pushed `chunk` points at a time, `finish`. `marks` gets the
+/// clock after the last push.
+#[inline(never)]
+fn build_submap(
+    cfg: SubmapConfig,
+    scratch: &mut [u8],
+    scan: &[[f32; 3]],
+    chunk: usize,
+    out: &mut [[f32; 3]],
+    clock: &hw::Clock,
+    pushed: &mut u64,
+) -> Result<SubmapStats, SubmapError> {
+    let mut b = SubmapBuilder::new(cfg, scratch)?;
+    for c in scan.chunks(chunk) {
+        b.push(c)?;
+    }
+    *pushed = clock.instructions();
+    b.finish(out)
+}
+
+/// `core::fmt::Write` that checks the text written against `rest`.
+struct Matches<'a> {
+    rest: &'a str,
+    ok: bool,
+}
+
+impl core::fmt::Write for Matches<'_> {
+    fn write_str(&mut self, s: &str) -> core::fmt::Result {
+        match self.rest.strip_prefix(s) {
+            Some(r) => self.rest = r,
+            None => {
+                self.ok = false;
+                self.rest = "";
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Builds the submap of the raw scan in the static scratch, compares the
+/// points and the statistics with the host's, and returns it as the cloud
+/// to describe.
+fn submap(s: Submap, clock: &hw::Clock, low_water: &mut usize) -> (Cloud<'static>, SubmapFigures) {
+    let need = submap_scratch_bytes(&s.cfg);
+    if need != s.scratch_bytes {
+        fail!(
+            "submap_scratch_bytes {need} on target, {} on host",
+            s.scratch_bytes
+        );
+    }
+    let (Some(scratch), Some(out)) = (s.scratch, s.out) else {
+        fail!("submap buffers already taken")
+    };
+    if need > scratch.len() {
+        fail!(
+            "submap_scratch_bytes {need} > static scratch {}",
+            scratch.len()
+        );
+    }
+    let scan: &[[f32; 3]] = match bytemuck::try_cast_slice(&s.scan.0) {
+        Ok(p) => p,
+        Err(e) => fail!("{}: scan: {e:?}", s.scan_name),
+    };
+    let n = s.cfg.n_points;
+    let out_bytes = out.len();
+    let points: &mut [[f32; 3]] = match bytemuck::try_cast_slice_mut(out) {
+        Ok(p) if p.len() == n => p,
+        _ => fail!("submap output buffer: {out_bytes} bytes for {n} points"),
+    };
+    scratch.fill(SCRATCH_PAINT);
+    points.fill([f32::NAN; 3]);
+
+    *low_water = (*low_water).min(hw::stack_low_water());
+    hw::repaint_stack(*low_water);
+    let sp0 = hw::sp();
+    let mut pushed = 0u64;
+    let t0 = clock.instructions();
+    let result = build_submap(
+        s.cfg,
+        &mut scratch[..need],
+        scan,
+        s.chunk_points,
+        points,
+        clock,
+        &mut pushed,
+    );
+    let t1 = clock.instructions();
+    let lw = hw::stack_low_water();
+    *low_water = (*low_water).min(lw);
+    let stack = sp0.saturating_sub(lw);
+    let stats = match result {
+        Ok(st) => st,
+        Err(e) => fail!("{}: submap: {e}", s.scan_name),
+    };
+    let scratch_touched = scratch
+        .iter()
+        .rposition(|&b| b != SCRATCH_PAINT)
+        .map_or(0, |i| i + 1);
+    if scratch_touched > need {
+        fail!("submap scratch written up to {scratch_touched}, past submap_scratch_bytes {need}");
+    }
+
+    // The device's submap, read-only from here on (it is the cloud).
+    let points: &'static [[f32; 3]] = points;
+    let host: &[f32] = match bytemuck::try_cast_slice(&s.expected_points.0) {
+        Ok(p) => p,
+        Err(e) => fail!("host submap: {e:?}"),
+    };
+    let dev: &[f32] = bytemuck::cast_slice(points);
+    if host.len() != dev.len() {
+        fail!(
+            "host submap has {} values, device {}",
+            host.len(),
+            dev.len()
+        );
+    }
+    let mut bits_differ = 0usize;
+    let mut max_abs_diff = 0f64;
+    for (&a, &b) in dev.iter().zip(host) {
+        bits_differ += usize::from(a.to_bits() != b.to_bits());
+        let d = (f64::from(a) - f64::from(b)).abs();
+        max_abs_diff = if d.is_nan() {
+            f64::NAN
+        } else {
+            max_abs_diff.max(d)
+        };
+    }
+    let mut m = Matches {
+        rest: s.expected_stats,
+        ok: true,
+    };
+    let _ = core::fmt::write(&mut m, format_args!("{stats:?}"));
+    let stats_match = m.ok && m.rest.is_empty();
+    let ok = bits_differ == 0 && stats_match;
+    hprintln!(
+        "submap: {} raw_points {} non_finite {} cropped {} chunks {}x{} voxels {} coarsenings {} ground_voxels {} kept {} cells {} padded {} duplicated {} refilled {} instructions {} (push {} finish {}) bits_differ {} stats {} {}",
+        s.scan_name,
+        stats.points_pushed,
+        stats.non_finite,
+        stats.cropped,
+        scan.len().div_ceil(s.chunk_points.max(1)),
+        s.chunk_points,
+        stats.voxels,
+        stats.coarsenings,
+        stats.ground_voxels,
+        stats.kept_voxels,
+        stats.cells,
+        stats.padded,
+        stats.duplicated,
+        stats.refilled,
+        t1 - t0,
+        pushed.saturating_sub(t0),
+        t1.saturating_sub(pushed),
+        bits_differ,
+        if stats_match { "match" } else { "DIFFER" },
+        if ok { "ok" } else { "MISMATCH" }
+    );
+    let cloud = Cloud {
+        name: "submap",
+        n_points: n,
+        points: bytemuck::cast_slice(points),
+        arena_bytes: s.arena_bytes,
+        expected: s.expected,
+    };
+    let figures = SubmapFigures {
+        ok,
+        scratch_bytes: need,
+        scratch_touched,
+        scratch_static: scratch.len(),
+        out_bytes,
+        push: pushed.saturating_sub(t0),
+        finish: t1.saturating_sub(pushed),
+        stack,
+        bits_differ,
+        max_abs_diff,
+        stats_match,
+    };
+    (cloud, figures)
 }
