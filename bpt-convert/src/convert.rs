@@ -63,6 +63,8 @@ fn f32_bytes(v: &[f32]) -> Vec<u8> {
 
 /// A linear `W` (`[c_out][c_in]`), optional bias and BatchNorm, as read.
 struct Linear {
+    /// The weight tensor's name (and the BatchNorm's, if any), for errors.
+    name: String,
     w: Vec<f32>,
     c_in: usize,
     c_out: usize,
@@ -109,6 +111,10 @@ fn read_linear(
     c_in: usize,
     c_out: usize,
 ) -> Result<Linear> {
+    let name = match bn {
+        Some(p) => format!("`{weight}` (folded with `{p}`)"),
+        None => format!("`{weight}`"),
+    };
     let w = ck.get(weight, &[c_out, c_in])?.to_vec();
     let bias = match bias {
         Some(b) => Some(ck.get(b, &[c_out])?.to_vec()),
@@ -119,6 +125,7 @@ fn read_linear(
         None => None,
     };
     Ok(Linear {
+        name,
         w,
         c_in,
         c_out,
@@ -146,7 +153,20 @@ fn record(
     }
 }
 
-fn real_layer(kind: LayerKind, block: u8, l: &Linear, dtype: RealDtype) -> LayerData {
+/// Fails naming the layer if a folded value does not fit the storage type.
+fn check_range(l: &Linear, what: &str, v: &[f32], max: f32) -> Result<()> {
+    if let Some(i) = v.iter().position(|x| !(x.abs() <= max)) {
+        bail!(
+            "tensor {}: folded {what} {} at index {i} does not fit {} (BatchNorm variance too small or weights too large)",
+            l.name,
+            v[i],
+            if max < f32::MAX { "f16; use --real-weights f32" } else { "f32" }
+        );
+    }
+    Ok(())
+}
+
+fn real_layer(kind: LayerKind, block: u8, l: &Linear, dtype: RealDtype) -> Result<LayerData> {
     let (s, t) = l.folded();
     // Folded weights, transposed to [c_in][c_out].
     let mut wt = vec![0f32; l.c_in * l.c_out];
@@ -156,6 +176,13 @@ fn real_layer(kind: LayerKind, block: u8, l: &Linear, dtype: RealDtype) -> Layer
         }
     }
     let bias: Vec<f32> = t.iter().map(|&v| v as f32).collect();
+    let wmax = if dtype == RealDtype::F16 {
+        65504.0
+    } else {
+        f32::MAX
+    };
+    check_range(l, "weight", &wt, wmax)?;
+    check_range(l, "bias", &bias, f32::MAX)?;
     let encoding = format::real_encoding(dtype);
     let (weight, scale) = match dtype {
         RealDtype::F32 => (f32_bytes(&wt), Vec::new()),
@@ -181,15 +208,15 @@ fn real_layer(kind: LayerKind, block: u8, l: &Linear, dtype: RealDtype) -> Layer
             (q, f32_bytes(&scale))
         }
     };
-    LayerData {
+    Ok(LayerData {
         record: record(kind, block, encoding, Binarizer::None, l.c_in, l.c_out),
         weight,
         scale,
         shift: f32_bytes(&bias),
-    }
+    })
 }
 
-fn binary_layer(kind: LayerKind, block: u8, l: &Linear, threshold: f32) -> LayerData {
+fn binary_layer(kind: LayerKind, block: u8, l: &Linear, threshold: f32) -> Result<LayerData> {
     let n = l.w.len() as f64;
     let mu = l.w.iter().map(|&x| x as f64).sum::<f64>() / n;
     let alpha = (l.w.iter().map(|&x| (x as f64).abs()).sum::<f64>() / n) as f32;
@@ -211,13 +238,18 @@ fn binary_layer(kind: LayerKind, block: u8, l: &Linear, threshold: f32) -> Layer
     } else {
         0.0
     };
-    let f = |v: &[f64]| f32_bytes(&v.iter().map(|&x| x as f32).collect::<Vec<_>>());
-    LayerData {
+    let (s, t): (Vec<f32>, Vec<f32>) = (
+        s.iter().map(|&x| x as f32).collect(),
+        t.iter().map(|&x| x as f32).collect(),
+    );
+    check_range(l, "BatchNorm scale", &s, f32::MAX)?;
+    check_range(l, "shift", &t, f32::MAX)?;
+    Ok(LayerData {
         record: rec,
         weight: words.iter().flat_map(|w| w.to_le_bytes()).collect(),
-        scale: f(&s),
-        shift: f(&t),
-    }
+        scale: f32_bytes(&s),
+        shift: f32_bytes(&t),
+    })
 }
 
 fn dim(ck: &Checkpoint, name: &str, axis: usize) -> Result<usize> {
@@ -303,11 +335,11 @@ pub fn convert(ck: &Checkpoint, opts: &Options) -> Result<Converted> {
     layers.push(real(
         LayerKind::Embed1,
         &read_linear(ck, "conv1.weight", None, Some("bn1"), 3, c_emb)?,
-    ));
+    )?);
     layers.push(real(
         LayerKind::Embed2,
         &read_linear(ck, "conv2.weight", None, Some("bn2"), c_emb, c_emb)?,
-    ));
+    )?);
     for (g, (ci, co), ka, kb) in [
         (0, (c_emb, c1), LayerKind::Local0A, LayerKind::Local0B),
         (1, (c1, c2), LayerKind::Local1A, LayerKind::Local1B),
@@ -323,7 +355,7 @@ pub fn convert(ck: &Checkpoint, opts: &Options) -> Result<Converted> {
                 2 * ci,
                 co,
             )?,
-        ));
+        )?);
         layers.push(real(
             kb,
             &read_linear(
@@ -334,7 +366,7 @@ pub fn convert(ck: &Checkpoint, opts: &Options) -> Result<Converted> {
                 co,
                 co,
             )?,
-        ));
+        )?);
     }
     let tf = |kind: LayerKind, block: u8, l: &Linear| match opts.precision {
         Precision::Binary => binary_layer(kind, block, l, thr),
@@ -351,7 +383,7 @@ pub fn convert(ck: &Checkpoint, opts: &Options) -> Result<Converted> {
             c2,
             c2,
         )?,
-    ));
+    )?);
     layers.push(tf(
         LayerKind::Pt2,
         0,
@@ -363,7 +395,7 @@ pub fn convert(ck: &Checkpoint, opts: &Options) -> Result<Converted> {
             c2,
             c2,
         )?,
-    ));
+    )?);
     for i in 1..=n_sa {
         let p = format!("pt_last.sa{i}");
         let (q, k) = (format!("{p}.q_conv.weight"), format!("{p}.k_conv.weight"));
@@ -379,7 +411,7 @@ pub fn convert(ck: &Checkpoint, opts: &Options) -> Result<Converted> {
             LayerKind::SaQ,
             block,
             &read_linear(ck, &qk_name(i), None, None, c2, c_qk)?,
-        ));
+        )?);
         layers.push(tf(
             LayerKind::SaV,
             block,
@@ -391,7 +423,7 @@ pub fn convert(ck: &Checkpoint, opts: &Options) -> Result<Converted> {
                 c2,
                 c2,
             )?,
-        ));
+        )?);
         layers.push(tf(
             LayerKind::SaT,
             block,
@@ -403,7 +435,7 @@ pub fn convert(ck: &Checkpoint, opts: &Options) -> Result<Converted> {
                 c2,
                 c2,
             )?,
-        ));
+        )?);
     }
     layers.push(tf(
         LayerKind::Fuse,
@@ -416,12 +448,12 @@ pub fn convert(ck: &Checkpoint, opts: &Options) -> Result<Converted> {
             config.z_channels(),
             c_fuse,
         )?,
-    ));
+    )?);
     if has_head {
         layers.push(real(
             LayerKind::Head,
             &read_linear(ck, "head.weight", Some("head.bias"), None, c_fuse, d_out)?,
-        ));
+        )?);
     }
     let blob = write_blob(&config, &mut layers)?;
     Ok(Converted {

@@ -238,3 +238,39 @@ fn unused_tensors_are_warned_and_output_replaced_atomically() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("needs at least 64"));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn folding_overflow_is_named() {
+    // Found by the checkpoint fuzzer: a tiny BatchNorm variance folds to inf.
+    let dir = tmpdir("fold");
+    let ck =
+        root().join("fuzz/artifacts-found/checkpoint_convert-fp-fold-overflow-min.safetensors");
+    let out = dir.join("out.bpt");
+    let o = bin()
+        .arg("convert")
+        .arg(&ck)
+        .arg("-o")
+        .arg(&out)
+        .args(["--precision", "fp"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("pt_last.sa1.trans_conv.weight") && err.contains("does not fit f32"),
+        "{err}"
+    );
+    assert!(!out.exists());
+    let ck = root().join("fuzz/artifacts-found/checkpoint_convert-f16-overflow-min.safetensors");
+    let o = bin()
+        .arg("convert")
+        .arg(&ck)
+        .arg("-o")
+        .arg(&out)
+        .args(["--real-weights", "f16"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("does not fit f16"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
