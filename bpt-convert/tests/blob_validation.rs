@@ -425,12 +425,14 @@ fn every_single_bit_flip_is_rejected_fp_f16_i8() {
 }
 
 /// Single-bit flips behind the CRC: the flipped blob gets a valid checksum,
-/// so the structural checks must catch it. Every flip in the header and in
-/// the structural fields of the layer table (kind, block, encoding,
-/// binarizer, sizes, section lengths, the low 4 bits of section offsets,
-/// reserved) is rejected; flips elsewhere (configuration values, weights,
-/// alpha, threshold, padding) may give another valid model, which must then
-/// describe without panicking.
+/// so the structural checks must catch it. Every flip in the header, in the
+/// padding after the configuration and the table, in the padding bits of a
+/// binary weight row, and in the structural fields of the layer table
+/// (kind, block, encoding, binarizer, sizes, section lengths, the offset of
+/// an empty section, the low 4 bits of other section offsets, reserved) is
+/// rejected; flips elsewhere (configuration values, weights, alpha,
+/// threshold) may give another valid model, which must then describe
+/// without panicking.
 #[test]
 fn every_single_bit_flip_with_crc_recomputed_is_safe() {
     let points = tiny_cloud();
@@ -441,9 +443,38 @@ fn every_single_bit_flip_with_crc_recomputed_is_safe() {
         let blob = tiny_blob(precision, dtype);
         let l = Layout::of(&blob);
         // Whether a flip of `bit` of `byte` must be rejected.
+        // The padding bits of the binary weight rows: (byte, first padding bit).
+        let mut row_padding = std::collections::BTreeMap::new();
+        for i in 0..l.layers {
+            let r = |f: usize| u32_at(&blob, l.rec(i, f)) as usize;
+            if blob[l.rec(i, rec::ENCODING)] != 3 || r(rec::C_IN) % 32 == 0 {
+                continue;
+            }
+            let (c_in, off) = (r(rec::C_IN), r(rec::WEIGHT_OFF));
+            let stride = c_in.div_ceil(32);
+            for row in 0..r(rec::C_OUT) {
+                let last = off + 4 * (row * stride + stride - 1);
+                for k in 0..4 {
+                    let first = (c_in % 32).saturating_sub(8 * k).min(8);
+                    if first < 8 {
+                        row_padding.insert(last + k, first);
+                    }
+                }
+            }
+        }
+        // Whether a flip of `bit` of `byte` must be rejected.
         let must_reject = |byte: usize, bit: usize| -> bool {
             if byte < HEADER_LEN {
                 return true;
+            }
+            // Zero padding after the configuration and after the table.
+            if (HEADER_LEN + l.config_len..l.table_off).contains(&byte)
+                || (l.table_end()..l.data_off).contains(&byte)
+            {
+                return true;
+            }
+            if let Some(&first) = row_padding.get(&byte) {
+                return bit >= first;
             }
             if byte < l.table_off || byte >= l.table_end() {
                 return false;
@@ -453,16 +484,16 @@ fn every_single_bit_flip_with_crc_recomputed_is_safe() {
             match field {
                 // kind, block, encoding, binarizer, c_in, c_out
                 0..=11 => true,
-                // Section offsets: only their low 4 bits (alignment) are sure
-                // to be caught; a higher bit may move a section onto another.
-                // The offset of an empty section is not checked by bpt-core
-                // (see `spec_gap_empty_section_offset_must_be_zero`).
-                rec::WEIGHT_OFF | rec::SCALE_OFF | rec::SHIFT_OFF => {
-                    bit < 4 && u32_at(&blob, record + field + 4) != 0
+                // Section offsets: an empty section's must stay 0; otherwise
+                // only the low 4 bits (alignment) are sure to be caught, a
+                // higher bit may move a section onto another.
+                12..=15 | 20..=23 | 28..=31 => {
+                    let start = record + (field - 12) / 8 * 8 + 12;
+                    u32_at(&blob, start + 4) == 0 || (byte == start && bit < 4)
                 }
                 // Section lengths and the reserved word.
                 16..=19 | 24..=27 | 32..=35 | 44..=47 => true,
-                // The rest of the offsets, alpha, threshold.
+                // Alpha, threshold.
                 _ => false,
             }
         };
@@ -1193,14 +1224,14 @@ fn intact_blob_still_loads_and_describes() {
 }
 
 // ---------------------------------------------------------------------------
-// Rules of docs/FORMAT.md that bpt-core does not enforce yet. Each of these
-// blobs has a valid CRC, so only a crafted blob (or a converter bug) can
-// carry them. Run with `--ignored`; un-ignore once `Blob::parse` checks them.
+// Rules of docs/FORMAT.md that these tests found unenforced (fixed in
+// bpt-core since; kept as regression tests). Each of these blobs has a valid
+// CRC, so only a crafted blob (or a converter bug) can carry them.
 
 /// FORMAT.md, binary encoding: "padding bits 0". The sign (xor) popcount form
 /// relies on it (`bpt_core::bits`: "padding bits past len are always zero, so
-/// the popcount forms need no masking"): with padding bits set in SaT's rows
-/// the blob is accepted and the descriptor silently changes.
+/// the popcount forms need no masking"): before the fix, padding bits set in
+/// SaT's rows were accepted and silently changed the descriptor.
 #[test]
 fn spec_gap_binary_padding_bits_must_be_zero() {
     let b = tiny_blob(Precision::Binary, RealDtype::F32);
