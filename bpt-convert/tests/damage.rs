@@ -1026,13 +1026,11 @@ fn convert_rejects_damaged_checkpoints() {
     assert_intact_describes(&dir, &written);
 }
 
-/// The converter's finding of the fuzzer (docs/FUZZING.md): weights that
-/// fold past the range of f32 (`s * W`), or past f16 with `--real-weights
-/// f16`. The CLI already exits 1, leaves no output and prints `error: ...`
-/// last, which is checked here; but the message says "internal error:
-/// written blob does not load: layer N holds a non-finite value" instead of
-/// naming the tensor, and the unused-tensor warning comes before it (two
-/// lines). The strict form is `converter_names_the_tensor_that_overflows`.
+/// The converter's finding of the fuzzer (docs/FUZZING.md, reproducers in
+/// `fuzz/artifacts-found/`): weights that fold past the range of f32
+/// (`s * W`), or past f16 with `--real-weights f16`. It used to end in "internal
+/// error: written blob does not load: layer N holds a non-finite value",
+/// after the unused-tensor warning; now the converter names the tensor.
 fn fold_overflow_cases() -> Vec<(&'static str, PathBuf, Vec<&'static str>, &'static str)> {
     let found = root().join("fuzz/artifacts-found");
     vec![
@@ -1073,18 +1071,6 @@ fn convert_fold_overflow(dir: &Dir, path: &Path, extra: &[&str]) -> Outcome {
 }
 
 #[test]
-fn convert_fails_cleanly_when_folded_weights_overflow() {
-    let dir = Dir::new("overflow");
-    for (case, path, extra, _) in fold_overflow_cases() {
-        let o = convert_fold_overflow(&dir, &path, &extra);
-        assert_eq!(o.code, Some(1), "{case}: {}", o.stderr);
-        let last = o.stderr.trim_end().lines().last().unwrap_or("");
-        assert!(last.starts_with("error: "), "{case}: {:?}", o.stderr);
-    }
-}
-
-#[test]
-#[ignore = "converter finding (docs/FUZZING.md): folded weights are not checked for overflow"]
 fn converter_names_the_tensor_that_overflows() {
     let dir = Dir::new("overflow-strict");
     for (case, path, extra, tensor) in fold_overflow_cases() {

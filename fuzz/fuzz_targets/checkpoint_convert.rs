@@ -3,23 +3,16 @@
 //! weights). No panic; any blob the converter produces must load
 //! (`Model::from_bytes`) - the CLI reports the opposite as an internal error.
 //!
-//! Known finding (docs/FUZZING.md, `fuzz/artifacts-found/checkpoint_convert-*`):
-//! the converter does not check that folded weights stay finite (f32
-//! overflow of `s * W`, or f16 overflow past 65504), so it writes a blob
-//! that is then rejected with `NonFinite`. The CLI still exits 1 (with an
-//! "internal error" message, no output file). Until the converter checks
-//! this itself, that one outcome is tolerated here so the fuzzer keeps
-//! looking for others; set BPT_FUZZ_STRICT=1 to make it a crash again.
+//! Finding (docs/FUZZING.md, `fuzz/artifacts-found/checkpoint_convert-*`):
+//! weights that folded past f32 / f16 used to give a blob rejected with
+//! `NonFinite`; the converter now reports the tensor instead.
 #![no_main]
 
 use bpt_convert::blobfile::AlignedBytes;
 use bpt_convert::checkpoint::Checkpoint;
 use bpt_convert::convert::{convert, Options};
-use bpt_core::{FormatError, Precision, RealDtype};
+use bpt_core::{Precision, RealDtype};
 use libfuzzer_sys::fuzz_target;
-use std::sync::LazyLock;
-
-static STRICT: LazyLock<bool> = LazyLock::new(|| std::env::var_os("BPT_FUZZ_STRICT").is_some());
 
 fn opts(precision: Precision, real_dtype: RealDtype) -> Options {
     Options {
@@ -48,10 +41,8 @@ fuzz_target!(|data: &[u8]| {
             return;
         };
         let blob = AlignedBytes::new(&out.blob);
-        match bpt_rt::Model::from_bytes(blob.bytes()) {
-            Ok(_) => {}
-            Err(bpt_rt::Error::Blob(FormatError::NonFinite { .. })) if !*STRICT => {}
-            Err(e) => panic!("the converter wrote a blob that does not load: {e}"),
+        if let Err(e) = bpt_rt::Model::from_bytes(blob.bytes()) {
+            panic!("the converter wrote a blob that does not load: {e}");
         }
     }
 });
