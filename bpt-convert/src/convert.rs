@@ -155,7 +155,7 @@ fn record(
 
 /// Fails naming the layer if a folded value does not fit the storage type.
 fn check_range(l: &Linear, what: &str, v: &[f32], max: f32) -> Result<()> {
-    if let Some(i) = v.iter().position(|x| !(x.abs() <= max)) {
+    if let Some(i) = v.iter().position(|x| !x.is_finite() || x.abs() > max) {
         bail!(
             "tensor {}: folded {what} {} at index {i} does not fit {} (BatchNorm variance too small or weights too large)",
             l.name,
