@@ -111,43 +111,27 @@ pub fn load_sequence(dir: &Path) -> Result<Sequence> {
     let per = meta["points_per_submap"].as_u64().unwrap_or(4096) as usize;
     let sub_name = meta["files"]["submaps"].as_str().unwrap_or("submaps.npy");
     let pose_name = meta["files"]["poses"].as_str().unwrap_or("poses.csv");
-    let pp = dir.join(pose_name);
-    let text =
-        std::fs::read_to_string(&pp).with_context(|| format!("cannot read {}", pp.display()))?;
-    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-    let header: Vec<String> = lines
-        .next()
-        .ok_or_else(|| anyhow!("{}: empty", pp.display()))?
-        .split(',')
-        .map(|s| s.trim().to_ascii_lowercase())
-        .collect();
-    let col = |n: &str| {
-        header
-            .iter()
-            .position(|h| h == n)
-            .ok_or_else(|| anyhow!("{}: no column '{n}'", pp.display()))
-    };
-    let (ct, cx, cy) = (col("timestamp")?, col("easting")?, col("northing")?);
-    let ch = col("heading").ok();
-    let mut poses = Vec::new();
-    for (i, l) in lines.enumerate() {
-        let f: Vec<&str> = l.split(',').map(str::trim).collect();
-        let num = |c: usize| -> Result<f64> {
-            f.get(c)
-                .ok_or_else(|| anyhow!("{}: row {} is short", pp.display(), i + 2))?
-                .parse::<f64>()
-                .with_context(|| format!("{}: row {}", pp.display(), i + 2))
-        };
-        poses.push(Pose {
-            timestamp: num(ct)? as u64,
-            x: num(cx)?,
-            y: num(cy)?,
-            heading: match ch {
-                Some(c) => num(c)?,
-                None => 0.0,
-            },
-        });
-    }
+    let table = crate::csv::Table::read(&dir.join(pose_name))?;
+    let (ct, cx, cy) = (
+        table.col("timestamp")?,
+        table.col("easting")?,
+        table.col("northing")?,
+    );
+    let ch = table.opt_col("heading");
+    let poses = table
+        .rows()
+        .map(|r| {
+            Ok(Pose {
+                timestamp: r.num(ct)? as u64,
+                x: r.num(cx)?,
+                y: r.num(cy)?,
+                heading: match ch {
+                    Some(c) => r.num(c)?,
+                    None => 0.0,
+                },
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
     let sp = dir.join(sub_name);
     let pts = cloud::read_cloud(&sp, CloudFormat::Auto)
         .with_context(|| format!("reading {}", sp.display()))?;

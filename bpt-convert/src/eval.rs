@@ -464,38 +464,11 @@ pub struct LayoutOptions {
 }
 
 fn read_csv(path: &Path) -> Result<Vec<(String, f64, f64)>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-    let header: Vec<String> = lines
-        .next()
-        .ok_or_else(|| anyhow!("{}: empty csv", path.display()))?
-        .split(',')
-        .map(|s| s.trim().to_ascii_lowercase())
-        .collect();
-    let col = |name: &str| {
-        header
-            .iter()
-            .position(|h| h == name)
-            .ok_or_else(|| anyhow!("{}: no column '{name}' in the header", path.display()))
-    };
-    let (ct, cn, ce) = (col("timestamp")?, col("northing")?, col("easting")?);
-    let mut out = Vec::new();
-    for (i, line) in lines.enumerate() {
-        let f: Vec<&str> = line.split(',').map(str::trim).collect();
-        let get = |c: usize| {
-            f.get(c)
-                .copied()
-                .ok_or_else(|| anyhow!("{}: row {} is short", path.display(), i + 2))
-        };
-        let num = |c: usize| -> Result<f64> {
-            let s = get(c)?;
-            s.parse::<f64>()
-                .with_context(|| format!("{}: row {}: bad number '{s}'", path.display(), i + 2))
-        };
-        out.push((get(ct)?.to_string(), num(cn)?, num(ce)?));
-    }
-    Ok(out)
+    let t = crate::csv::Table::read(path)?;
+    let (ct, cn, ce) = (t.col("timestamp")?, t.col("northing")?, t.col("easting")?);
+    t.rows()
+        .map(|r| Ok((r.str(ct)?.to_string(), r.num(cn)?, r.num(ce)?)))
+        .collect()
 }
 
 /// Reads a dataset folder (see the module documentation).

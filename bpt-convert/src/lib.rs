@@ -10,6 +10,7 @@ pub mod blobfile;
 pub mod checkpoint;
 pub mod cloud;
 pub mod convert;
+pub mod csv;
 pub mod dataset;
 pub mod demo;
 pub mod eval;
