@@ -395,6 +395,109 @@ class BPT(nn.Module):
         return gvec
 
 
+# ------------------------------------------------- 180-degree yaw invariance
+#
+# A weight structure (no change to the computed network): hidden channels come
+# in twin pairs (2i, 2i + 1), and every layer commutes with the rotation of the
+# cloud by 180 degrees about z, R (x, y, z) = (-x, -y, z), acting on hidden
+# features as the twin swap P (c -> c ^ 1):
+#   conv1           W[P] = W diag(-1, -1, 1)     (xyz -> twins)
+#   hidden layers   W[P][:, P] = W, b[P] = b     (incl. BN gamma, beta, stats)
+#   conv_fuse.0     W[:, P] = W                  (twins -> invariant channels)
+# Concatenations of even-sized twin blocks ([f_j - f_c; f_c], the fuse input)
+# keep the c ^ 1 form, q q^T is invariant under P, softmax, binarizers
+# (elementwise; alpha, beta, mean W are permutation invariant) commute with it.
+# FPS/kNN see the same squared distances, so the descriptor of R(cloud) equals
+# that of the cloud up to float summation order. Each tied weight is kept as
+# the projection 0.5 (W + P W P^T) of a free parameter (torch parametrize).
+
+
+def _twin(n):
+    if n % 2:
+        raise ValueError(f"flip equivariance needs even channel counts, got {n}")
+    return torch.arange(n) ^ 1
+
+
+class _SymHidden(nn.Module):
+    def forward(self, w):
+        po = _twin(w.shape[0])
+        if w.dim() == 1:
+            return 0.5 * (w + w[po])
+        return 0.5 * (w + w[po][:, _twin(w.shape[1])])
+
+
+class _SymXyz(nn.Module):
+    def forward(self, w):
+        s = torch.tensor([-1.0, -1.0, 1.0], dtype=w.dtype).view(1, 3, *([1] * (w.dim() - 2)))
+        return 0.5 * (w + w[_twin(w.shape[0])] * s)
+
+
+class _SymFuse(nn.Module):
+    def forward(self, w):
+        return 0.5 * (w + w[:, _twin(w.shape[1])])
+
+
+def _flip_plan(model):
+    """(module, tensor names, parametrization) of every constrained layer."""
+    hid = _SymHidden
+    plan = [(model.conv1, ("weight",), _SymXyz), (model.bn1, ("weight", "bias"), hid),
+            (model.conv2, ("weight",), hid), (model.bn2, ("weight", "bias"), hid)]
+    for lo in (model.gather_local_0, model.gather_local_1, model.pt_last):
+        for n in ("conv1", "conv2", "bn1", "bn2"):
+            m = getattr(lo, n)
+            plan.append((m, ("weight",) if n.startswith("conv") else ("weight", "bias"), hid))
+    for i in range(1, model.cfg.n_sa + 1):
+        sa = getattr(model.pt_last, f"sa{i}")
+        plan += [(sa.q_conv, ("weight",), hid), (sa.v_conv, ("weight", "bias"), hid),
+                 (sa.trans_conv, ("weight", "bias"), hid), (sa.after_norm, ("weight", "bias"), hid)]
+    plan.append((model.conv_fuse[0], ("weight",), _SymFuse))
+    return plan
+
+
+def make_flip_equivariant(model):
+    """Constrain model (in place) to the twin structure above."""
+    from torch.nn.utils import parametrize
+    for m, names, cls in _flip_plan(model):
+        for n in names:
+            parametrize.register_parametrization(m, n, cls())
+    symmetrize_bn_stats(model)
+    return model
+
+
+def symmetrize_bn_stats(model):
+    """Average the running statistics of twin channels (in place)."""
+    with torch.no_grad():
+        for m, names, cls in _flip_plan(model):
+            if isinstance(m, nn.BatchNorm1d) and cls is _SymHidden:
+                for b in (m.running_mean, m.running_var):
+                    b.copy_(0.5 * (b + b[_twin(b.shape[0])]))
+
+
+def is_flip_equivariant(model):
+    from torch.nn.utils import parametrize
+    return parametrize.is_parametrized(model.conv1)
+
+
+def bake(model):
+    """A plain BPT (no parametrizations) computing what ``model`` computes,
+    with symmetrized BN statistics; ``model`` itself is left untouched."""
+    plain = BPT(model.cfg, binary=model.binary)
+    if not is_flip_equivariant(model):
+        plain.load_state_dict(model.state_dict())
+        return plain.train(model.training)
+    sd = {}
+    with torch.no_grad():
+        for name in plain.state_dict():
+            mod_path, _, leaf = name.rpartition(".")
+            if mod_path.endswith("k_conv"):  # k_conv shares q_conv's weight
+                mod_path = mod_path[:-len("k_conv")] + "q_conv"
+            mod = model.get_submodule(mod_path)
+            sd[name] = getattr(mod, leaf).detach().clone()
+    plain.load_state_dict(sd)
+    symmetrize_bn_stats(plain)
+    return plain.train(model.training)
+
+
 def export_state_dict(model):
     """Float32 tensors with MODEL.md's names (k_conv dropped: it is q_conv)."""
     sd = {}

@@ -42,7 +42,8 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from bpt_torch import BPT, BPTConfig, geometry  # noqa: E402
+from bpt_torch import (BPT, BPTConfig, bake, geometry, make_flip_equivariant,  # noqa: E402
+                       symmetrize_bn_stats)
 from pnv_dataset import PNVDataset, evaluate_recall  # noqa: E402
 
 
@@ -159,6 +160,89 @@ def sample_tuple(data, q, rng, cache, n_pos=2, n_neg=8, hard_frac=0.5, n_cand=40
     return [q] + list(pos) + list(negs) + [other]
 
 
+def yaw_augment(x, rng, mode, jitter_deg):
+    """Rotate each cloud of x (B, N, 3) about z by a random yaw (training only).
+
+    'flip': 0 or pi (same or opposite driving direction) plus a uniform
+    jitter of +-jitter_deg; 'full': uniform in [0, 2 pi). FPS/kNN depend only
+    on distances, so the cached geometry stays valid for the rotated cloud."""
+    if mode == "none":
+        return x
+    B = x.shape[0]
+    if mode == "flip":
+        a = np.pi * rng.integers(0, 2, B) + np.deg2rad(jitter_deg) * rng.uniform(-1, 1, B)
+    else:
+        a = rng.uniform(0, 2 * np.pi, B)
+    c = torch.from_numpy(np.cos(a)).float()[:, None]
+    s = torch.from_numpy(np.sin(a)).float()[:, None]
+    x0, y0 = x[..., 0], x[..., 1]
+    return torch.stack([c * x0 - s * y0, s * x0 + c * y0, x[..., 2]], dim=-1)
+
+
+def sample_groups(data, q, rng, cache, n_groups, hard_frac=0.5, n_cand=400, pos_radius=10.0):
+    """n_groups groups of 3 submaps (an anchor and 2 of its positives, all
+    three within pos_radius of each other, so that each member is an anchor
+    whose positives are the other two). The group anchors are more than
+    neg_radius + 2 pos_radius apart, so every member of another group is a
+    negative (beyond neg_radius) of every member of this one. With a
+    descriptor cache, half of the further anchors are hard (nearest in
+    descriptor space to the anchors chosen so far among n_cand random
+    candidates), the rest random. Returns the flat index list (3 per group)."""
+    xy = data.train_xy
+    sep = data.neg_radius + 2 * pos_radius
+    anchors = [q]
+    n_hard = int(round((n_groups - 1) * hard_frac)) if cache is not None else 0
+    pool = np.asarray(data.usable)
+    for gi in range(1, n_groups):
+        d_geo = np.hypot(*(xy[pool][:, None, :] - xy[anchors][None, :, :]).transpose(2, 0, 1)).min(1)
+        ok = pool[d_geo > sep]
+        if len(ok) == 0:
+            ok = pool[d_geo > data.neg_radius]
+        if gi <= n_hard:
+            cand = rng.choice(ok, min(n_cand, len(ok)), replace=False)
+            dd = ((cache[cand][:, None, :] - cache[anchors][None, :, :]) ** 2).sum(-1).min(1)
+            anchors.append(int(cand[np.argmin(dd)]))
+        else:
+            anchors.append(int(rng.choice(ok)))
+    out = []
+    for a in anchors:
+        pos = np.asarray(data.tq[a]["positives"])
+        p1 = int(rng.choice(pos))
+        close = pos[(pos != p1) & (np.hypot(*(xy[pos] - xy[p1]).T) <= pos_radius)]
+        p2 = int(rng.choice(close)) if len(close) else int(rng.choice(pos[pos != p1]))
+        out += [a, p1, p2]
+    return out
+
+
+def group_quadruplet(d, n_groups, rng, m1=0.5, m2=0.2):
+    """The lazy quadruplet loss (paper eq. 8) for every member of every group
+    as the anchor: its 2 positives are the other members of its group, its
+    negatives the members of the other groups; the extra negative is a random
+    member of one other group c, compared against the negatives outside c
+    (which are all beyond neg_radius from it). Mean over the 3 n_groups
+    anchors. d: (3 n_groups, D)."""
+    D = ((d[:, None, :] - d[None, :, :]) ** 2).sum(-1)
+    g = torch.arange(3 * n_groups) // 3
+    same = g[:, None] == g[None, :]
+    eye = torch.eye(3 * n_groups, dtype=torch.bool)
+    big = torch.finfo(d.dtype).max / 4
+    dp = torch.where(same & ~eye, D, torch.zeros_like(D)).max(1).values
+    dn = torch.where(~same, D, torch.full_like(D, big)).min(1).values
+    l1 = torch.clamp(dp - dn + m1, min=0)
+    l2 = []
+    for i in range(3 * n_groups):
+        gi = int(g[i])
+        c = int(rng.choice([k for k in range(n_groups) if k != gi]))
+        star = 3 * c + int(rng.integers(0, 3))
+        neg = (g != gi) & (g != c)
+        if not bool(neg.any()):
+            l2.append(torch.zeros((), dtype=d.dtype))
+            continue
+        l2.append(torch.clamp(dp[i] - D[star][neg].min() + m2, min=0))
+    l2 = torch.stack(l2)
+    return (l1 + l2).mean(), l1.mean(), l2.mean()
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", required=True)
@@ -193,6 +277,16 @@ def main(argv=None):
                     help="scale q_conv's initial weight (binary: 10 makes the attention non-degenerate)")
     ap.add_argument("--sa-bias-init", type=float, default=None,
                     help="initial after_norm.bias of every SA block (binary: -1)")
+    ap.add_argument("--batch-mode", choices=["tuple", "groups"], default="tuple",
+                    help="tuple: one PointNetVLAD tuple (1+2+8+1 clouds) per step; groups: "
+                         "--groups groups of 3 mutual positives, every member an anchor")
+    ap.add_argument("--groups", type=int, default=4)
+    ap.add_argument("--rot-aug", choices=["none", "flip", "full"], default="none",
+                    help="random yaw of every training cloud (see yaw_augment)")
+    ap.add_argument("--rot-jitter-deg", type=float, default=20.0)
+    ap.add_argument("--flip-equivariant", action="store_true",
+                    help="twin-channel weight structure: descriptor invariant to a 180 degree yaw "
+                         "(bpt_torch.make_flip_equivariant; the network is still MODEL.md's)")
     ap.add_argument("--resume", default=None, help="last.pt to continue from")
     ap.add_argument("--schedule-start", default=None,
                     help="UTC HH:MM the run first started (with --resume: the lr schedule continues)")
@@ -228,10 +322,15 @@ def main(argv=None):
                 if a.sa_bias_init is not None:
                     sa.after_norm.bias.fill_(a.sa_bias_init)
         log(fh, f"init: q_conv x{a.qk_init_scale}, after_norm.bias = {a.sa_bias_init}")
+    if a.flip_equivariant:
+        make_flip_equivariant(model)
+        log(fh, "flip-equivariant twin-channel structure")
     n_par = sum(p.numel() for p in model.parameters())
     log(fh, f"{n_par} parameters")
     opt = torch.optim.Adam(model.parameters(), lr=a.lr)
-    spe = a.steps_per_epoch or len(data.usable)
+    # an epoch: every usable training submap in a batch once on average
+    per_step = 3 * a.groups if a.batch_mode == "groups" else 1
+    spe = a.steps_per_epoch or int(math.ceil(len(data.usable) / per_step))
     total = int(math.ceil(a.epochs * spe))
     step0, best, hist = 0, None, []
     if a.resume:
@@ -266,6 +365,8 @@ def main(argv=None):
 
     def do_eval(step, cache_train):
         t0 = time.time()
+        if a.flip_equivariant:
+            symmetrize_bn_stats(model)
         r = evaluate(model, data)
         cache = describe_all(model, data, list(range(data.n_train))) if cache_train else None
         rec = {"step": step, "epoch": round(step / spe, 3), "recall_at_1": r["recall_at_1"],
@@ -276,7 +377,7 @@ def main(argv=None):
         key = (r["recall_at_1pct"], r["recall_at_1"])
         if best is None or key > (best["recall_at_1pct"], best["recall_at_1"]):
             best = dict(rec)
-            torch.save({"model": model.state_dict(), "cfg": cfg.to_dict(), "binary": binary,
+            torch.save({"model": bake(model).state_dict(), "cfg": cfg.to_dict(), "binary": binary,
                         "step": step, "recall": r}, os.path.join(a.out, "best.pt"))
         log(fh, f"eval {json.dumps(rec)} best {json.dumps(best)}")
         torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
@@ -301,12 +402,19 @@ def main(argv=None):
         if not order:
             order = list(rng.permutation(data.usable))
         q = int(order.pop())
-        idx = sample_tuple(data, q, rng, cache, hard_frac=a.hard_frac)
+        if a.batch_mode == "groups":
+            idx = sample_groups(data, q, rng, cache, a.groups, hard_frac=a.hard_frac)
+        else:
+            idx = sample_tuple(data, q, rng, cache, hard_frac=a.hard_frac)
         for gph in opt.param_groups:
             gph["lr"] = lr_at(step)
         x, geo = data.batch(idx)
+        x = yaw_augment(x, rng, a.rot_aug, a.rot_jitter_deg)
         d = model(x, geo)
-        loss, l1, l2 = lazy_quadruplet(d[0], d[1:3], d[3:11], d[11], a.margin1, a.margin2)
+        if a.batch_mode == "groups":
+            loss, l1, l2 = group_quadruplet(d, a.groups, rng, a.margin1, a.margin2)
+        else:
+            loss, l1, l2 = lazy_quadruplet(d[0], d[1:3], d[3:11], d[11], a.margin1, a.margin2)
         opt.zero_grad(set_to_none=True)
         if loss.item() > 0:
             loss.backward()
