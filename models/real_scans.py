@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""Real LiDAR scans for the submap tests (tests/fixtures/real/), and their
-NumPy reference submaps.
+"""Real LiDAR scans for the submap and place tests (tests/fixtures/real/),
+and their NumPy reference submaps.
 
 These scans are test data only: never use them for training or tuning.
 
@@ -33,6 +33,37 @@ writes
   (``OS-1-128_v2.3.0_1024x10_lb_n3_poses_kitti.txt``, LiDAR poses, no calib).
 * ``os1_32_g.npy``: the frame of ``OS-1-32-G_v2.1.1_1024x10.pcap`` (32 x 1024,
   full resolution), same conventions.
+
+and the other recordings of ``sdk/tests`` with a complete frame (the table
+``RECORDINGS`` below; same conventions: sensor frame, metres, NaN = no
+return, float32 ``(H * W, 3)`` in (beam, column) order, at most 32768
+points). They are there for ``bpt-convert/tests/real_places.rs``: frames of
+one recording against frames of other recordings. A recording with several
+frames gives ``NAME_f0.npy``, ``NAME_f1.npy``, ... (consecutive frames,
+100 ms apart), one with a single frame ``NAME.npy``:
+
+* ``os0_128_v301_f{0,1}.npy``: ``osfs/OS-0-128_v3.0.1_1024x10_20241017_141645.osf``
+  (OS-0-128, an indoor bench scene), its 2 complete frames (the 2nd and 3rd
+  of the file; the 1st is partial), every 2nd beam and column (64 x 512);
+* ``os0_8_f{0,1,2}.npy``: ``osfs/osf_fw_3.2_10scans.osf`` (OS-0-8, 8 x 2048,
+  full resolution, 16384 points), the first 3 of its 10 frames;
+* ``os0_128_pd1.npy``: ``osfs/pose_delta_1_128.osf``, the OS-0-128 frame
+  (128 x 2048 -> every 2nd beam, every 4th column, 64 x 512). The file holds
+  one frame of each of two sensors, not two frames of one;
+* ``os1_128_pd2.npy``: ``osfs/pose_delta_2_128.osf``, the first sensor's
+  OS-1-128 frame (64 x 512 as above); same layout as ``pose_delta_1``;
+* ``os0_128_u1.npy``: ``pcaps/OS-0-128-U1_v2.3.0_1024x10.pcap`` (64 x 512);
+* ``os0_32_u1.npy``: ``pcaps/OS-0-32-U1_v2.2.0_1024x10.pcap`` (32 x 1024);
+* ``os1_64.npy``: ``pcaps/OS-1-64_1024x10_fw20.pcap`` with
+  ``OS-1-64_sensor_config_reduced.json`` (64 x 1024 -> 64 x 512);
+* ``os2_128_u1.npy``: ``pcaps/OS-2-128-U1_v2.3.0_1024x10.pcap`` (64 x 512);
+* ``os2_32_u0.npy``: ``pcaps/OS-2-32-U0_v2.0.0_1024x10.pcap`` (32 x 1024).
+
+Each pcap has the metadata ``.json`` of the same name unless said otherwise;
+an OSF carries its own. Of the pcaps only the OS-1-128 one holds more than
+one complete frame, hence the OSFs. What is left out, and why, is listed
+above ``RECORDINGS``. The existing files above are written exactly as before
+(checked byte for byte).
 
 ``refs`` (numpy only; regenerates the reference outputs from the committed
 scans with ``models/submap_ref.py``)::
@@ -241,10 +272,14 @@ def refs(dirname):
 # extraction (needs ouster-sdk)
 
 
-def ouster_frames(pcap_path, meta_path, rows=1, cols=1):
-    from ouster.sdk import core, pcap  # noqa: imported here: only `extract` needs it
+def _decode(src, rows, cols, limit=None):
+    """The complete frames of the first sensor of an ouster-sdk scan source,
+    in file order: ``XYZLut`` (sensor frame, metres, no extrinsics), NaN where
+    the range is 0 (no return), every ``rows``-th beam and ``cols``-th column,
+    float32 ``(H/rows * W/cols, 3)`` in (beam, column) order. Partial frames
+    (``complete()`` false) are skipped; at most ``limit`` frames."""
+    from ouster.sdk import core  # noqa: imported here: only `extract` needs it
 
-    src = pcap.PcapScanSource(pcap_path, meta=[meta_path])
     info = src.sensor_info[0]
     lut = core.XYZLut(info)
     frames = []
@@ -256,7 +291,78 @@ def ouster_frames(pcap_path, meta_path, rows=1, cols=1):
         xyz = lut(r).astype(np.float32)  # (H, W, 3) sensor frame, metres
         xyz[r == 0] = np.nan
         frames.append(np.ascontiguousarray(xyz[::rows, ::cols].reshape(-1, 3)))
+        if limit is not None and len(frames) == limit:
+            break
     return frames
+
+
+def ouster_frames(pcap_path, meta_path, rows=1, cols=1, limit=None):
+    from ouster.sdk import pcap  # noqa: imported here: only `extract` needs it
+
+    return _decode(pcap.PcapScanSource(pcap_path, meta=[meta_path]), rows, cols, limit)
+
+
+def osf_frames(osf_path, rows=1, cols=1, limit=None):
+    from ouster.sdk import osf  # noqa: imported here: only `extract` needs it
+
+    return _decode(osf.OsfScanSource(osf_path), rows, cols, limit)
+
+
+# The other recordings of ouster-sdk 1.0.1 ``sdk/tests`` that hold a
+# complete frame (besides the two extracted first, which other tests pin):
+# (fixture name, file, pcap metadata or None for an OSF, beam step, column
+# step, frames). The first ``frames`` complete frames are taken, consecutive
+# (100 ms apart); a recording with one frame is written as NAME.npy, one with
+# several as NAME_f0.npy, NAME_f1.npy, ... The steps keep a frame at
+# <= 32768 points.
+#
+# * ``pose_delta_{1,2}_128.osf`` hold one frame of each of two sensors, not
+#   two frames of one: the SDK's scan source hands the second sensor's frame
+#   to the first sensor (the "out-of-order data" warning), so only the first
+#   frame (the first sensor's) is taken.
+# * Left out: the OS-1-128 OSF (``OS-1-128_v2.3.0_1024x10_lb_n3.osf``, the
+#   frames of os1_128_f*), the copies of the OS-0-128-U1 pcap in
+#   ``pcap_with(out)_extrinsics``; files without a complete frame
+#   (``OS-1-128_767798045_*``: 128 of 1024 columns, ``shot_limiting_test``,
+#   ``duplicate_id``, ``*-single-packet``, ``empty_*``, ``imu_zm_no_lidar``,
+#   ``bags/512x10_raw.bag``) or that do not decode (``same_ports*``: duplicate
+#   ports, ``VLI-16-one-packet``: no metadata); ``windowed_frame*`` (an
+#   azimuth window of a frame); the OSFs that are reader test cases
+#   (``bad_*``, ``single_scan_*``, ``normals_*``, ``empty_osf``); and the
+#   indoor bench scenes of the sensor of ``os0_128_v301`` (``crc_test.pcap``,
+#   ``zone_monitor/single_frame_zm.osf``), which may show the same place as
+#   that recording and would then not be "another place".
+RECORDINGS = [
+    # several consecutive frames of one place
+    ("os0_128_v301", "osfs/OS-0-128_v3.0.1_1024x10_20241017_141645.osf", None, 2, 2, 2),  # 1st frame partial
+    ("os0_8", "osfs/osf_fw_3.2_10scans.osf", None, 1, 1, 3),
+    # one frame
+    ("os0_128_pd1", "osfs/pose_delta_1_128.osf", None, 2, 4, 1),
+    ("os1_128_pd2", "osfs/pose_delta_2_128.osf", None, 2, 4, 1),
+    ("os0_128_u1", "pcaps/OS-0-128-U1_v2.3.0_1024x10.pcap", "pcaps/OS-0-128-U1_v2.3.0_1024x10.json", 2, 2, 1),
+    ("os0_32_u1", "pcaps/OS-0-32-U1_v2.2.0_1024x10.pcap", "pcaps/OS-0-32-U1_v2.2.0_1024x10.json", 1, 1, 1),
+    ("os1_64", "pcaps/OS-1-64_1024x10_fw20.pcap", "pcaps/OS-1-64_sensor_config_reduced.json", 1, 2, 1),
+    ("os2_128_u1", "pcaps/OS-2-128-U1_v2.3.0_1024x10.pcap", "pcaps/OS-2-128-U1_v2.3.0_1024x10.json", 2, 2, 1),
+    ("os2_32_u0", "pcaps/OS-2-32-U0_v2.0.0_1024x10.pcap", "pcaps/OS-2-32-U0_v2.0.0_1024x10.json", 1, 1, 1),
+]
+
+
+def extract_recordings(ouster, dirname):
+    tests = os.path.join(ouster, "sdk", "tests")
+    for name, path, meta, rows, cols, frames in RECORDINGS:
+        p = os.path.join(tests, path)
+        if meta is None:
+            fr = osf_frames(p, rows, cols, limit=frames)
+        else:
+            fr = ouster_frames(p, os.path.join(tests, meta), rows, cols, limit=frames)
+        assert len(fr) == frames, (path, len(fr))
+        for f in fr:
+            assert f.shape[0] <= 32768 and f.dtype == np.float32, (path, f.shape, f.dtype)
+        if frames == 1:
+            np.save(os.path.join(dirname, f"{name}.npy"), fr[0])
+        else:
+            for i, f in enumerate(fr):
+                np.save(os.path.join(dirname, f"{name}_f{i}.npy"), f)
 
 
 def extract(pcd_rs, ouster, dirname):
@@ -276,6 +382,7 @@ def extract(pcd_rs, ouster, dirname):
         f.write(poses)
     fr = ouster_frames(os.path.join(pc, "OS-1-32-G_v2.1.1_1024x10.pcap"), os.path.join(pc, "OS-1-32-G_v2.1.1_1024x10.json"))
     np.save(os.path.join(dirname, "os1_32_g.npy"), fr[0])
+    extract_recordings(ouster, dirname)
     for n in sorted(os.listdir(dirname)):
         print(n, os.path.getsize(os.path.join(dirname, n)))
 
