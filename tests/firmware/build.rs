@@ -7,14 +7,24 @@
 //! [...]}` per cloud). For each cloud it writes the points as raw little-endian
 //! f32 (for `include_bytes!`), the host descriptor as exact bit patterns, and
 //! `Model::arena_bytes(n)` computed by the host build of bpt-rt.
+//!
+//! For `placedb-m4` it also runs the loop closure of `src/places.rs` with the
+//! host build of `bpt_rt::placedb` on the host descriptors of model
+//! `trained`, and embeds the results the image must reproduce.
 
 use std::env;
 use std::fmt::Write as _;
 use std::fs;
 use std::path::{Path, PathBuf};
 
+/// The loop-closure rule of `placedb-m4`, the same source as the image's.
+#[allow(dead_code)]
+#[path = "src/places.rs"]
+mod places;
+
 /// Models an image can embed (`gen::NAME` in the image).
-const MODELS: &[&str] = &["small", "default"];
+/// (`trained` is the shipped `models/default.bpt`, copied by run.sh.)
+const MODELS: &[&str] = &["small", "default", "trained"];
 
 /// Bytes painted past each model's largest arena, checked untouched after a run.
 const ARENA_GUARD: usize = 4096;
@@ -37,7 +47,12 @@ const IMAGES: &[&str] = &[
     "selftest-m4",
     "selftest-m0",
     "submap-m4",
+    "placedb-m4",
 ];
+
+/// Model whose descriptors the `placedb-m4` image's place database holds
+/// (its clouds are the sequence's submaps, in order).
+const PLACEDB_MODEL: &str = "trained";
 
 /// Model that describes the `submap-m4` image's submap (its blob and arena
 /// come from `gen::MODEL`).
@@ -86,6 +101,7 @@ fn main() {
         src += &gen_model(model, &gen_dir, &out);
     }
     src += &gen_submap(&gen_dir, &out);
+    src += &gen_placedb(&gen_dir);
     fs::write(out.join("gen.rs"), src).unwrap();
 }
 
@@ -347,7 +363,262 @@ fn gen_submap(gen_dir: &Path, out: &Path) -> String {
     )
 }
 
-/// Reads an `(N, 3)` C-order `.npy` of `<f4` or `<f8` into flat f32 xyz.
+/// `pub mod placedb` for the `placedb-m4` image, from run.sh's
+/// `placedb.args` (the sequence folder, then `--frames F,F,...`,
+/// `--exclude N`, `--ratio R`, `--gt-radius M`, one item a line) and
+/// `PLACEDB_MODEL.jsonl` (`bpt-convert describe` of those frames' submaps,
+/// in that order, written by run.sh as `frame_FFF.npy`).
+///
+/// It checks that each embedded cloud is its frame's submap in the
+/// sequence's `submaps.npy`, reads the frames' poses, and runs the loop
+/// closure of `src/places.rs` with the host build of `bpt_rt::placedb` on the
+/// host descriptors: every query's full result (ids, distance bits) and
+/// acceptance are what the image must reproduce.
+fn gen_placedb(gen_dir: &Path) -> String {
+    let args_path = gen_dir.join("placedb.args");
+    let jsonl_path = gen_dir.join(format!("{PLACEDB_MODEL}.jsonl"));
+    for p in [&args_path, &jsonl_path] {
+        println!("cargo:rerun-if-changed={}", p.display());
+    }
+    let args = fs::read_to_string(&args_path).unwrap_or_else(|e| {
+        panic!(
+            "{}: {e} (run `bash tests/firmware/run.sh`, or set BPT_FW_GEN to its output)",
+            args_path.display()
+        )
+    });
+    let args: Vec<&str> = args.lines().filter(|l| !l.is_empty()).collect();
+    let seq = PathBuf::from(args[0]);
+    let (mut frames, mut exclude, mut ratio, mut radius) = (Vec::new(), None, None, None);
+    let mut it = args[1..].iter();
+    while let Some(&flag) = it.next() {
+        let v = *it
+            .next()
+            .unwrap_or_else(|| panic!("placedb.args: {flag} without a value"));
+        let bad = |e: &dyn std::fmt::Display| -> ! { panic!("placedb.args: {flag} {v}: {e}") };
+        match flag {
+            "--frames" => {
+                frames = v
+                    .split(',')
+                    .map(|f| f.trim().parse::<u32>().unwrap_or_else(|e| bad(&e)))
+                    .collect()
+            }
+            "--exclude" => exclude = Some(v.parse::<usize>().unwrap_or_else(|e| bad(&e))),
+            "--ratio" => ratio = Some(v.parse::<f32>().unwrap_or_else(|e| bad(&e))),
+            "--gt-radius" => radius = Some(v.parse::<f64>().unwrap_or_else(|e| bad(&e))),
+            _ => panic!("placedb.args: unknown flag {flag}"),
+        }
+    }
+    let (Some(exclude), Some(ratio), Some(radius)) = (exclude, ratio, radius) else {
+        panic!("placedb.args: --exclude, --ratio and --gt-radius are required")
+    };
+    assert!(
+        !frames.is_empty() && frames.windows(2).all(|w| w[0] < w[1]),
+        "placedb.args: --frames must be increasing (the drive's order)"
+    );
+
+    // The sequence: points per submap, the submaps, the poses (row = frame).
+    let meta_path = seq.join("sequence.json");
+    let poses_path = seq.join("poses.csv");
+    let sub_path = seq.join("submaps.npy");
+    for p in [&meta_path, &poses_path, &sub_path] {
+        println!("cargo:rerun-if-changed={}", p.display());
+    }
+    let meta: serde_json::Value = serde_json::from_str(
+        &fs::read_to_string(&meta_path).unwrap_or_else(|e| panic!("{}: {e}", meta_path.display())),
+    )
+    .unwrap_or_else(|e| panic!("{}: {e}", meta_path.display()));
+    let per = meta["points_per_submap"]
+        .as_u64()
+        .expect("sequence.json: points_per_submap") as usize;
+    let all = read_npy_xyz(&sub_path);
+    let poses_csv =
+        fs::read_to_string(&poses_path).unwrap_or_else(|e| panic!("{}: {e}", poses_path.display()));
+    let mut lines = poses_csv.lines().filter(|l| !l.trim().is_empty());
+    let header: Vec<&str> = lines.next().expect("poses.csv: empty").split(',').collect();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| h.trim().eq_ignore_ascii_case(name))
+            .unwrap_or_else(|| panic!("{}: no column {name}", poses_path.display()))
+    };
+    let (ci, cx, cy) = (col("index"), col("easting"), col("northing"));
+    let rows: Vec<Vec<&str>> = lines
+        .map(|l| l.split(',').map(str::trim).collect())
+        .collect();
+    assert_eq!(
+        all.len(),
+        3 * per * rows.len(),
+        "{}: not {} submaps of {per} points",
+        sub_path.display(),
+        rows.len()
+    );
+    let poses: Vec<places::Pose> = frames
+        .iter()
+        .map(|&f| {
+            let r = rows
+                .get(f as usize)
+                .unwrap_or_else(|| panic!("frame {f}: the sequence has {} frames", rows.len()));
+            let num = |c: usize| -> f64 {
+                r[c].parse()
+                    .unwrap_or_else(|e| panic!("{}: frame {f}: {e}", poses_path.display()))
+            };
+            assert_eq!(num(ci), f64::from(f), "{}: row {f}", poses_path.display());
+            places::Pose {
+                frame: f,
+                x: num(cx),
+                y: num(cy),
+            }
+        })
+        .collect();
+
+    // The host descriptors, of the clouds run.sh extracted: each must be its
+    // frame's submap (the f16 rows, widened exactly).
+    let jsonl =
+        fs::read_to_string(&jsonl_path).unwrap_or_else(|e| panic!("{}: {e}", jsonl_path.display()));
+    let mut descs = Vec::new();
+    for (i, line) in jsonl.lines().filter(|l| !l.trim().is_empty()).enumerate() {
+        let v: serde_json::Value = serde_json::from_str(line)
+            .unwrap_or_else(|e| panic!("{}:{}: {e}", jsonl_path.display(), i + 1));
+        let cloud = PathBuf::from(v["cloud"].as_str().expect("cloud path"));
+        let f = *frames
+            .get(i)
+            .unwrap_or_else(|| panic!("{}: more clouds than --frames", jsonl_path.display()))
+            as usize;
+        let pts = read_npy_xyz(&cloud);
+        let want = &all[3 * per * f..3 * per * (f + 1)];
+        assert!(
+            pts.len() == want.len()
+                && pts
+                    .iter()
+                    .zip(want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{}: not frame {f} of {}",
+            cloud.display(),
+            sub_path.display()
+        );
+        let d: Vec<f32> = v["descriptor"]
+            .as_array()
+            .expect("descriptor array")
+            .iter()
+            .map(|x| x.as_f64().expect("descriptor value") as f32)
+            .collect();
+        descs.push(d);
+    }
+    assert_eq!(
+        descs.len(),
+        frames.len(),
+        "{}: one descriptor per frame",
+        jsonl_path.display()
+    );
+
+    // Ground truth: the image is meant to show both kinds of frame.
+    let gt: Vec<Option<(usize, f64)>> = (0..frames.len())
+        .map(|i| places::revisit(&poses, i, exclude, radius))
+        .collect();
+    let revisits = gt.iter().filter(|g| g.is_some()).count();
+    let others = (0..frames.len())
+        .filter(|&i| gt[i].is_none() && places::eligible(i, exclude) > 0)
+        .count();
+    assert!(
+        revisits >= 2 && others >= 2,
+        "placedb.args: {revisits} frames revisit an eligible frame within {radius} m and {others} do not; choose frames with at least 2 of each"
+    );
+
+    let d_out = descs[0].len();
+    let results = match d_out {
+        64 => host_placedb::<64>(&descs, &frames, exclude, ratio),
+        128 => host_placedb::<128>(&descs, &frames, exclude, ratio),
+        256 => host_placedb::<256>(&descs, &frames, exclude, ratio),
+        512 => host_placedb::<512>(&descs, &frames, exclude, ratio),
+        1024 => host_placedb::<1024>(&descs, &frames, exclude, ratio),
+        d => panic!("{PLACEDB_MODEL}: d_out {d}: add it to gen_placedb's dispatch"),
+    };
+
+    let f64_bits = |x: f64| format!("f64::from_bits({:#018x})", x.to_bits());
+    let mut poses_src = String::new();
+    let mut expected_src = String::new();
+    for (p, (matches, closure)) in poses.iter().zip(&results) {
+        writeln!(
+            poses_src,
+            "        Pose {{ frame: {}, x: {}, y: {} }},",
+            p.frame,
+            f64_bits(p.x),
+            f64_bits(p.y)
+        )
+        .unwrap();
+        let m: Vec<String> = matches
+            .iter()
+            .map(|(id, bits)| format!("({id}, {bits:#010x})"))
+            .collect();
+        writeln!(
+            expected_src,
+            "        ExpectedQuery {{ matches: &[{}], closure: {closure} }},",
+            m.join(", ")
+        )
+        .unwrap();
+    }
+    let n = frames.len();
+    format!(
+        "/// Image `placedb-m4`: frames {frames:?} of `{}`, model `{PLACEDB_MODEL}`.\n\
+         pub mod placedb {{\n    \
+         use crate::places::Pose;\n    \
+         use crate::ExpectedQuery;\n    \
+         /// Model describing the submaps (its clouds are the frames, in order).\n    \
+         pub use super::{PLACEDB_MODEL} as model;\n    \
+         /// Frames, and the place database's capacity.\n    pub const FRAMES: usize = {n};\n    \
+         /// Newest stored places a query leaves out.\n    pub const EXCLUDE_RECENT: usize = {exclude};\n    \
+         /// Acceptance ratio, nearest / median distance ({ratio}).\n    \
+         pub const RATIO: f32 = f32::from_bits({:#010x});\n    \
+         /// Ground-truth radius, metres ({radius}).\n    pub const GT_RADIUS_M: f64 = {};\n    \
+         /// The frames' poses (`poses.csv`).\n    pub static POSES: [Pose; {n}] = [\n{poses_src}    ];\n    \
+         /// The host's query result of each frame.\n    \
+         pub static EXPECTED: [ExpectedQuery; {n}] = [\n{expected_src}    ];\n}}\n",
+        seq.display(),
+        ratio.to_bits(),
+        f64_bits(radius),
+    )
+}
+
+/// The image's loop closure on the host: per frame, query every eligible
+/// place, reduce with [`places::nearest`], then add. Returns each query's
+/// `(id, dist_sq bits)` list and whether it was accepted.
+fn host_placedb<const D: usize>(
+    descs: &[Vec<f32>],
+    frames: &[u32],
+    exclude: usize,
+    ratio: f32,
+) -> Vec<(Vec<(u32, u32)>, bool)> {
+    use bpt_rt::placedb::{Match, PlaceDb};
+    // Results do not depend on the capacity while nothing is evicted.
+    const HOST_CAP: usize = 64;
+    assert!(
+        frames.len() <= HOST_CAP,
+        "placedb: more than {HOST_CAP} frames"
+    );
+    let mut db = PlaceDb::<HOST_CAP, D>::new();
+    let mut out = vec![Match::EMPTY; HOST_CAP];
+    let mut results = Vec::new();
+    for (d, &f) in descs.iter().zip(frames) {
+        let d: &[f32; D] = d.as_slice().try_into().expect("descriptor length");
+        let n = db
+            .query(d, HOST_CAP, exclude, &mut out)
+            .unwrap_or_else(|e| panic!("frame {f}: query: {e}"));
+        let closure = places::nearest(&out[..n], ratio).is_some_and(|x| x.closure);
+        results.push((
+            out[..n]
+                .iter()
+                .map(|m| (m.id, m.dist_sq.to_bits()))
+                .collect(),
+            closure,
+        ));
+        db.add(f, d)
+            .unwrap_or_else(|e| panic!("frame {f}: add: {e}"));
+    }
+    results
+}
+
+/// Reads an `(N, 3)` C-order `.npy` of `<f2`, `<f4` or `<f8` into flat f32
+/// xyz (exact: every f16 and f32 is an f32).
 fn read_npy_xyz(path: &Path) -> Vec<f32> {
     let bytes = fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     assert!(
@@ -388,12 +659,34 @@ fn read_npy_xyz(path: &Path) -> Vec<f32> {
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
             .collect()
+    } else if header.contains("'<f2'") {
+        data[..count * 2]
+            .chunks_exact(2)
+            .map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]])))
+            .collect()
     } else if header.contains("'<f8'") {
         data[..count * 8]
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32)
             .collect()
     } else {
-        panic!("{}: dtype not <f4/<f8: {header}", path.display())
+        panic!("{}: dtype not <f2/<f4/<f8: {header}", path.display())
+    }
+}
+
+/// IEEE half to single precision (exact).
+fn f16_to_f32(h: u16) -> f32 {
+    let sign = u32::from(h >> 15) << 31;
+    let exp = u32::from((h >> 10) & 0x1f);
+    let man = u32::from(h & 0x3ff);
+    match exp {
+        // Zero and subnormals: man x 2^-24, exact in f32.
+        0 => {
+            let v = man as f32 * f32::from_bits(0x3380_0000);
+            f32::from_bits(sign | v.to_bits())
+        }
+        // Infinities and NaN.
+        31 => f32::from_bits(sign | 0x7f80_0000 | (man << 13)),
+        _ => f32::from_bits(sign | ((exp + 112) << 23) | (man << 13)),
     }
 }

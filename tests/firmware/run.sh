@@ -2,9 +2,11 @@
 # Firmware tests: bpt-rt on Cortex-M0/M4/M7 under QEMU (docs/FIRMWARE.md).
 #
 # Builds the host converter, converts the fixture checkpoints, computes the
-# host descriptors, builds every image, runs each under QEMU with a timeout,
-# and prints `image: NAME` followed by its figures. Exits non-zero if any
-# image (or the defmt build check) fails.
+# host descriptors (also of the shipped model models/default.bpt on submaps
+# of the sample sequence, for placedb-m4; that step needs python3 with
+# numpy), builds every image, runs each under QEMU with a timeout, and prints
+# `image: NAME` followed by its figures. Exits non-zero if any image (or the
+# defmt build check) fails.
 #
 #   bash tests/firmware/run.sh            # everything
 #   bash tests/firmware/run.sh small-m4   # only the images named
@@ -21,6 +23,20 @@ CKPT=$ROOT/tests/fixtures/ckpt
 # reproduces submap.npy), so this is the one place the configuration lives.
 SUBMAP_SCAN=$ROOT/tests/fixtures/real/os1_32_g.npy
 SUBMAP_OPTS=(--n 4096 --max-voxels 8192 --voxel-size 0.25)
+# placedb-m4: loop closure on the device with the shipped trained model (read
+# here at run time and copied into $GEN as trained.bpt; not a fixture) on
+# these frames of the shipped sample sequence, in order. 104, 105, 140, 207
+# and 225 revisit earlier frames within 10 m (poses.csv), the others do not;
+# 6 is the neighbour of 5, and 105 of 104, which the exclusion window leaves
+# out. build.rs reads the same list (placedb.args) and checks the mix.
+# (BPT_FW_TRAINED=BLOB tries another blob of the kind, e.g. before shipping it.)
+TRAINED=${BPT_FW_TRAINED:-$ROOT/models/default.bpt}
+PLACEDB_SEQ=$ROOT/models/samples/sequence
+PLACEDB_FRAMES=(5 6 25 53 80 104 105 140 170 190 207 225)
+# As `bpt-convert demo`: the exclusion window (here in stored frames), the
+# acceptance ratio of the nearest to the median distance, the ground-truth
+# radius in metres.
+PLACEDB_OPTS=(--exclude 1 --ratio 0.5 --gt-radius 10)
 export CARGO_TERM_COLOR=never
 t_start=$(date +%s)
 
@@ -39,6 +55,7 @@ IMAGES=(
   "selftest-m4 thumbv7em-none-eabihf  mps2-an386  cortex-m4  300"
   "selftest-m0 thumbv6m-none-eabi     mps2-an385  cortex-m3  600"
   "submap-m4   thumbv7em-none-eabihf  mps2-an386  cortex-m4  600"
+  "placedb-m4  thumbv7em-none-eabihf  mps2-an386  cortex-m4  300"
 )
 # fault-m4 must fail: it checks that a HardFault is reported and exits 1.
 EXPECT_FAIL=" fault-m4 "
@@ -84,6 +101,28 @@ printf '%s\n' "$SUBMAP_SCAN" "${SUBMAP_OPTS[@]}" >"$GEN/submap.args"
   >"$GEN/submap.json" 2>/dev/null || die "building the host submap"
 "$CONVERT" describe "$GEN/default.bpt" --json "$GEN/submap.npy" \
   >"$GEN/submap.jsonl.tmp" && mv "$GEN/submap.jsonl.tmp" "$GEN/submap.jsonl" || die "describing the submap"
+# placedb-m4: the shipped model as it is now, the frames' submaps as f32 .npy
+# (frame_FFF.npy; exact, the sequence stores float16), their host descriptors,
+# and the argv for build.rs (the sequence first).
+cp "$TRAINED" "$GEN/trained.bpt.tmp" && mv "$GEN/trained.bpt.tmp" "$GEN/trained.bpt" ||
+  die "copying $TRAINED"
+mkdir -p "$GEN/placedb"
+python3 - "$PLACEDB_SEQ" "$GEN/placedb" "${PLACEDB_FRAMES[@]}" <<'PY' || die "extracting the placedb frames (python3 with numpy)"
+import json, pathlib, sys
+import numpy as np
+seq, out = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])
+per = json.loads((seq / "sequence.json").read_text())["points_per_submap"]
+sub = np.load(seq / "submaps.npy", mmap_mode="r")
+for f in map(int, sys.argv[3:]):
+    np.save(out / f"frame_{f:03d}.npy", np.asarray(sub[f * per:(f + 1) * per, :3], dtype="<f4"))
+PY
+frames_npy=()
+for f in "${PLACEDB_FRAMES[@]}"; do frames_npy+=("$(printf '%s/placedb/frame_%03d.npy' "$GEN" "$f")"); done
+"$CONVERT" describe "$GEN/trained.bpt" --json "${frames_npy[@]}" \
+  >"$GEN/trained.jsonl.tmp" && mv "$GEN/trained.jsonl.tmp" "$GEN/trained.jsonl" ||
+  die "describing the placedb frames"
+printf '%s\n' "$PLACEDB_SEQ" --frames "$(IFS=,; echo "${PLACEDB_FRAMES[*]}")" "${PLACEDB_OPTS[@]}" \
+  >"$GEN/placedb.args"
 
 failed=()
 passed=0

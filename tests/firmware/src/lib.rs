@@ -7,6 +7,9 @@
 //! 1 (fail, fault or panic). `docs/FIRMWARE.md` explains the figures.
 //! Image `submap-m4` ([`run_submap`]) first builds its cloud on the device
 //! from a raw scan with [`bpt_rt::submap`] and checks it against the host's.
+//! Image `placedb-m4` ([`run_placedb`]) runs loop closure on the device: each
+//! descriptor of a sequence of submaps queries a [`PlaceDb`] and is added to
+//! it, and the query results must equal the host's.
 //!
 //! | figure | how |
 //! |---|---|
@@ -20,7 +23,9 @@
 #![deny(unsafe_op_in_unsafe_fn)]
 
 pub mod hw;
+pub mod places;
 
+use bpt_rt::placedb::{Match, PlaceDb};
 use bpt_rt::submap::{submap_scratch_bytes, SubmapBuilder, SubmapConfig, SubmapError, SubmapStats};
 use bpt_rt::{Model, Stage};
 use cortex_m_semihosting::hprintln;
@@ -121,20 +126,49 @@ fn load(blob: &'static [u8]) -> Result<Model<'static>, bpt_rt::Error> {
 
 /// Runs the image: checks, describes every cloud, prints the figures, exits.
 pub fn run(image: Image<'_>) -> ! {
-    run_impl(image, None)
+    run_impl(image, None, None)
 }
 
 /// [`run`], but first builds a submap of the raw scan on the device
 /// (`bpt_rt::submap`), compares it with the host's, and describes it before
 /// the clouds.
 pub fn run_submap(image: Image<'_>, submap: Submap) -> ! {
-    run_impl(image, Some(submap))
+    run_impl(image, Some(submap), None)
 }
 
-/// Inlined into [`run`] and [`run_submap`], so the images without a submap
-/// link none of the builder.
+/// [`run`], and after each cloud's descriptor is checked, the loop-closure
+/// step of [`Places`]: query the place database, compare the result with
+/// the host's, add the descriptor. Then the closures found and the figures.
+pub fn run_placedb<const CAP: usize, const D: usize>(
+    image: Image<'_>,
+    places: Places<'_, CAP, D>,
+) -> ! {
+    let mut p = PlacesRun {
+        p: places,
+        matches: [Match::EMPTY; CAP],
+        closures: [None; CAP],
+        all_exact: true,
+        all_match: true,
+        queries: 0,
+        revisits: 0,
+        revisits_nearest_true: 0,
+        query_max: 0,
+        query_sum: 0,
+        add_max: 0,
+        stack: 0,
+    };
+    run_impl(image, None, Some(&mut p))
+}
+
+/// Inlined into [`run`], [`run_submap`] and [`run_placedb`], so the images
+/// without a submap or a place database link none of the builder or of
+/// `PlaceDb`.
 #[inline(always)]
-fn run_impl(image: Image<'_>, submap_step: Option<Submap>) -> ! {
+fn run_impl(
+    image: Image<'_>,
+    submap_step: Option<Submap>,
+    mut frames: Option<&mut dyn FrameStep>,
+) -> ! {
     let Some(p) = cortex_m::Peripherals::take() else {
         fail!("core peripherals already taken")
     };
@@ -215,7 +249,7 @@ fn run_impl(image: Image<'_>, submap_step: Option<Submap>) -> ! {
     let mut max_arena = 0usize;
     let mut max_touched = 0usize;
     let mut describe_stack = 0usize;
-    for cloud in submap_cloud.iter().chain(image.clouds) {
+    for (i, cloud) in submap_cloud.iter().chain(image.clouds).enumerate() {
         let points: &[[f32; 3]] = match bytemuck::try_cast_slice(cloud.points) {
             Ok(p) => p,
             Err(e) => fail!("{}: points: {e:?}", cloud.name),
@@ -322,6 +356,9 @@ fn run_impl(image: Image<'_>, submap_step: Option<Submap>) -> ! {
         };
         max_arena = max_arena.max(need);
         max_touched = max_touched.max(touched);
+        if let Some(f) = frames.as_deref_mut() {
+            ok &= f.frame(i, image.out, differ, &clock, &mut low_water);
+        }
     }
     low_water = low_water.min(hw::stack_low_water());
 
@@ -355,6 +392,9 @@ fn run_impl(image: Image<'_>, submap_step: Option<Submap>) -> ! {
             "submap_stats_match: {}",
             if f.stats_match { "yes" } else { "NO" }
         );
+    }
+    if let Some(f) = frames {
+        ok &= f.report();
     }
     if !ok {
         fail!(
@@ -563,4 +603,265 @@ fn submap(s: Submap, clock: &hw::Clock, low_water: &mut usize) -> (Cloud<'static
         stats_match,
     };
     (cloud, figures)
+}
+
+/// What the host's `PlaceDb` returned for one frame's query (build.rs ran
+/// [`places`] with the host build of `bpt_rt::placedb` on the host
+/// descriptors).
+pub struct ExpectedQuery {
+    /// Every eligible place, nearest first: `(id, dist_sq.to_bits())`.
+    pub matches: &'static [(u32, u32)],
+    /// Whether the acceptance rule reported a loop closure.
+    pub closure: bool,
+}
+
+/// Loop closure on the device (image `placedb-m4`): for each cloud, in
+/// order, after its descriptor is checked, query `db` for the nearest stored
+/// place, compare the result with the host's, then add the descriptor.
+pub struct Places<'a, const CAP: usize, const D: usize> {
+    /// The place database (`CAP` places of `D` floats), empty at start.
+    pub db: &'a mut PlaceDb<CAP, D>,
+    /// Newest stored places a query leaves out.
+    pub exclude_recent: usize,
+    /// Acceptance ratio (nearest / median distance), as `bpt-convert demo`.
+    pub ratio: f32,
+    /// Ground-truth radius, metres.
+    pub gt_radius_m: f64,
+    /// Each cloud's pose; its `frame` is the id stored.
+    pub poses: &'a [places::Pose],
+    /// Each cloud's host query result.
+    pub expected: &'a [ExpectedQuery],
+}
+
+/// A step run on every descriptor once it has been compared with the
+/// host's (the loop closure of [`Places`]), and its report at the end.
+trait FrameStep {
+    /// Frame `i`'s descriptor `desc`, of which `bits_differ` values are not
+    /// bit-identical to the host's; false if anything differs from the host.
+    fn frame(
+        &mut self,
+        i: usize,
+        desc: &[f32],
+        bits_differ: usize,
+        clock: &hw::Clock,
+        low_water: &mut usize,
+    ) -> bool;
+    /// Prints the figures; false if anything differed from the host.
+    fn report(&mut self) -> bool;
+}
+
+/// One detected loop closure.
+#[derive(Clone, Copy)]
+struct Closure {
+    frame: u32,
+    matched: u32,
+    dist_sq: f32,
+    ratio: f32,
+    gt_m: f64,
+    correct: bool,
+}
+
+/// [`Places`] while it runs.
+struct PlacesRun<'a, const CAP: usize, const D: usize> {
+    p: Places<'a, CAP, D>,
+    matches: [Match; CAP],
+    closures: [Option<Closure>; CAP],
+    all_exact: bool,
+    all_match: bool,
+    queries: usize,
+    revisits: usize,
+    revisits_nearest_true: usize,
+    query_max: u64,
+    query_sum: u64,
+    add_max: u64,
+    stack: usize,
+}
+
+impl<const CAP: usize, const D: usize> FrameStep for PlacesRun<'_, CAP, D> {
+    #[inline(never)]
+    fn frame(
+        &mut self,
+        i: usize,
+        desc: &[f32],
+        bits_differ: usize,
+        clock: &hw::Clock,
+        low_water: &mut usize,
+    ) -> bool {
+        // The loop closure needs the host's descriptors exactly, not within
+        // MAX_REL_ERR: a query result would differ otherwise.
+        self.all_exact &= bits_differ == 0;
+        let (Some(pose), Some(want)) = (self.p.poses.get(i), self.p.expected.get(i)) else {
+            fail!("frame {i}: no pose or host result")
+        };
+        let Ok(desc) = <&[f32; D]>::try_from(desc) else {
+            fail!("descriptor of {} floats, PlaceDb of {D}", desc.len())
+        };
+        *low_water = (*low_water).min(hw::stack_low_water());
+        hw::repaint_stack(*low_water);
+        let sp0 = hw::sp();
+        let t0 = clock.instructions();
+        let result = query(self.p.db, desc, self.p.exclude_recent, &mut self.matches);
+        let t1 = clock.instructions();
+        let lw = hw::stack_low_water();
+        *low_water = (*low_water).min(lw);
+        self.stack = self.stack.max(sp0.saturating_sub(lw));
+        let n = match result {
+            Ok(n) => n,
+            Err(e) => fail!("frame {}: query: {e}", pose.frame),
+        };
+        let query = t1 - t0;
+        if n > 0 {
+            self.queries += 1;
+            self.query_max = self.query_max.max(query);
+            self.query_sum += query;
+        }
+        let found = &self.matches[..n];
+        let same = n == want.matches.len()
+            && found
+                .iter()
+                .zip(want.matches)
+                .all(|(m, &(id, bits))| m.id == id && m.dist_sq.to_bits() == bits);
+        let nearest = places::nearest(found, self.p.ratio);
+        let same = same && nearest.is_some_and(|x| x.closure) == want.closure;
+        self.all_match &= same;
+
+        let revisit = places::revisit(self.p.poses, i, self.p.exclude_recent, self.p.gt_radius_m);
+        self.revisits += usize::from(revisit.is_some());
+        let gt = match revisit {
+            Some((j, m)) => (self.p.poses[j].frame, m),
+            None => (u32::MAX, f64::NAN),
+        };
+        match nearest {
+            Some(x) => {
+                let Some(mp) = places::pose_of(self.p.poses, x.id) else {
+                    fail!("frame {}: matched id {} has no pose", pose.frame, x.id)
+                };
+                let gt_m = places::metres(pose, mp);
+                let correct = gt_m <= self.p.gt_radius_m;
+                self.revisits_nearest_true += usize::from(correct);
+                if x.closure {
+                    self.closures[i] = Some(Closure {
+                        frame: pose.frame,
+                        matched: x.id,
+                        dist_sq: x.dist_sq,
+                        ratio: x.ratio,
+                        gt_m,
+                        correct,
+                    });
+                }
+                hprintln!(
+                    "place: frame {} eligible {} nearest {} dist_sq {:.6} ({:#010x}) median_dist_sq {:.6} ratio {:.3} closure {} matched_at {:.1} m revisit {} query_instructions {} host {}",
+                    pose.frame,
+                    n,
+                    x.id,
+                    x.dist_sq,
+                    x.dist_sq.to_bits(),
+                    x.median_dist_sq,
+                    x.ratio,
+                    if x.closure { "yes" } else { "no" },
+                    gt_m,
+                    Gt(gt),
+                    query,
+                    if same { "match" } else { "MISMATCH" }
+                );
+            }
+            None => hprintln!(
+                "place: frame {} eligible 0 revisit {} query_instructions {} host {}",
+                pose.frame,
+                Gt(gt),
+                query,
+                if same { "match" } else { "MISMATCH" }
+            ),
+        }
+
+        let t0 = clock.instructions();
+        let added = self.p.db.add(pose.frame, desc);
+        let add = clock.instructions() - t0;
+        if let Err(e) = added {
+            fail!("frame {}: add: {e}", pose.frame);
+        }
+        self.add_max = self.add_max.max(add);
+        same && bits_differ == 0
+    }
+
+    fn report(&mut self) -> bool {
+        let (mut true_, mut false_) = (0usize, 0usize);
+        for c in self.closures.iter().flatten() {
+            if c.correct {
+                true_ += 1;
+            } else {
+                false_ += 1;
+            }
+            hprintln!(
+                "closure: frame {} -> frame {} dist_sq {:.6} ratio {:.3} at {:.1} m {}",
+                c.frame,
+                c.matched,
+                c.dist_sq,
+                c.ratio,
+                c.gt_m,
+                if c.correct { "true" } else { "false" }
+            );
+        }
+        hprintln!("placedb_frames: {}", self.p.db.len());
+        hprintln!("placedb_exclude_recent: {}", self.p.exclude_recent);
+        hprintln!(
+            "placedb_bytes: {} (PlaceDb<{CAP}, {D}>)",
+            core::mem::size_of::<PlaceDb<CAP, D>>()
+        );
+        hprintln!("placedb_instructions_query: {}", self.query_max);
+        hprintln!(
+            "placedb_instructions_query_mean: {}",
+            self.query_sum / (self.queries.max(1) as u64)
+        );
+        hprintln!("placedb_instructions_add: {}", self.add_max);
+        hprintln!("stack_bytes_query: {}", self.stack);
+        hprintln!(
+            "closures: {} ({true_} true, {false_} false) of {} revisiting frames",
+            true_ + false_,
+            self.revisits
+        );
+        hprintln!(
+            "revisits_nearest_true: {} of {} (the nearest place within {} m, accepted or not)",
+            self.revisits_nearest_true,
+            self.revisits,
+            self.p.gt_radius_m
+        );
+        hprintln!(
+            "descriptors_bit_identical: {}",
+            if self.all_exact { "yes" } else { "NO" }
+        );
+        hprintln!(
+            "placedb_results_match: {}",
+            if self.all_match { "yes" } else { "NO" }
+        );
+        let ok = self.all_exact && self.all_match;
+        if !ok {
+            hprintln!("error: placedb: a descriptor is not bit-identical to the host's, or a query result differs from the host's");
+        }
+        ok
+    }
+}
+
+/// [`PlaceDb::query`] for every eligible place, in a frame of its own (its
+/// stack is measured).
+#[inline(never)]
+fn query<const CAP: usize, const D: usize>(
+    db: &PlaceDb<CAP, D>,
+    desc: &[f32; D],
+    exclude_recent: usize,
+    out: &mut [Match; CAP],
+) -> Result<usize, bpt_rt::placedb::PlaceDbError> {
+    db.query(desc, CAP, exclude_recent, out)
+}
+
+/// A frame's ground truth for printing: `frame F at M m`, or `no`.
+struct Gt((u32, f64));
+
+impl core::fmt::Display for Gt {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self.0 {
+            (u32::MAX, _) => f.write_str("no"),
+            (frame, m) => write!(f, "frame {frame} at {m:.1} m"),
+        }
+    }
 }
