@@ -287,6 +287,8 @@ def main(argv=None):
     ap.add_argument("--flip-equivariant", action="store_true",
                     help="twin-channel weight structure: descriptor invariant to a 180 degree yaw "
                          "(bpt_torch.make_flip_equivariant; the network is still MODEL.md's)")
+    ap.add_argument("--init-from", default=None,
+                    help="best.pt whose weights start this run (e.g. the FP model for a binary run)")
     ap.add_argument("--resume", default=None, help="last.pt to continue from")
     ap.add_argument("--schedule-start", default=None,
                     help="UTC HH:MM the run first started (with --resume: the lr schedule continues)")
@@ -307,6 +309,12 @@ def main(argv=None):
     log(fh, f"{len(data.usable)} usable training queries of {data.n_train}")
 
     model = BPT(cfg, binary=binary)
+    if a.init_from:
+        ck0 = torch.load(a.init_from)
+        if ck0["cfg"] != cfg.to_dict():
+            raise SystemExit(f"--init-from {a.init_from}: configuration differs")
+        model.load_state_dict(ck0["model"])
+        log(fh, f"initialised from {a.init_from} (step {ck0.get('step')}, binary={ck0.get('binary')})")
     if a.qk_init_scale != 1.0 or a.sa_bias_init is not None:
         # Binary attention needs beta_Q^2 * c_qk >> log(n) for the softmax to
         # be peaked enough that some A >= act_threshold; with PyTorch's default
