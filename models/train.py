@@ -289,6 +289,9 @@ def main(argv=None):
                          "(bpt_torch.make_flip_equivariant; the network is still MODEL.md's)")
     ap.add_argument("--init-from", default=None,
                     help="best.pt whose weights start this run (e.g. the FP model for a binary run)")
+    ap.add_argument("--init-prefixes", default=None,
+                    help="with --init-from: only tensors whose names start with one of these "
+                         "(comma-separated), e.g. the FP front end conv1,bn1,conv2,bn2,gather_local_")
     ap.add_argument("--resume", default=None, help="last.pt to continue from")
     ap.add_argument("--schedule-start", default=None,
                     help="UTC HH:MM the run first started (with --resume: the lr schedule continues)")
@@ -313,8 +316,13 @@ def main(argv=None):
         ck0 = torch.load(a.init_from)
         if ck0["cfg"] != cfg.to_dict():
             raise SystemExit(f"--init-from {a.init_from}: configuration differs")
-        model.load_state_dict(ck0["model"])
-        log(fh, f"initialised from {a.init_from} (step {ck0.get('step')}, binary={ck0.get('binary')})")
+        sd0 = ck0["model"]
+        if a.init_prefixes:
+            pre = tuple(x.strip() for x in a.init_prefixes.split(",") if x.strip())
+            sd0 = {k: v for k, v in sd0.items() if k.startswith(pre)}
+        missing, unexpected = model.load_state_dict(sd0, strict=not a.init_prefixes)
+        log(fh, f"initialised {len(sd0)} tensors from {a.init_from} (step {ck0.get('step')}, "
+                f"binary={ck0.get('binary')}, prefixes {a.init_prefixes})")
     if a.qk_init_scale != 1.0 or a.sa_bias_init is not None:
         # Binary attention needs beta_Q^2 * c_qk >> log(n) for the softmax to
         # be peaked enough that some A >= act_threshold; with PyTorch's default
