@@ -43,11 +43,23 @@ def load_trained(path):
     return m.eval(), cfg, ck
 
 
+def has_twin_structure(sd):
+    """True if the weights carry bpt_torch.make_flip_equivariant's structure
+    (checked exactly on the embedding and the fuse layer)."""
+    w1 = sd["conv1.weight"][:, :, 0]
+    tw = torch.arange(w1.shape[0]) ^ 1
+    if not torch.equal(w1[tw], w1 * torch.tensor([-1.0, -1.0, 1.0])):
+        return False
+    wf = sd["conv_fuse.0.weight"][:, :, 0]
+    return bool(torch.equal(wf[:, torch.arange(wf.shape[1]) ^ 1], wf))
+
+
 def export(ckpt, out, bpt=None, precision=None, convert="target/release/bpt-convert"):
     model, cfg, ck = load_trained(ckpt)
     sd = export_state_dict(model)
     meta = {"bpt_config": json.dumps(cfg.to_dict()), "trained_binary": str(bool(ck["binary"])),
             "train_step": str(ck.get("step")),
+            "yaw180_twin_structure": str(has_twin_structure(sd)),
             "recall": json.dumps({k: v for k, v in (ck.get("recall") or {}).items()
                                   if k != "recall_curve"})}
     save_file(sd, out, metadata=meta)
