@@ -90,6 +90,16 @@ def runtime_recall(blob, bench, convert="target/release/bpt-convert", chunk=200)
         locs.append(loc)
     r = evaluate_recall(descs, locs, 25.0)
     r.pop("recall_curve", None)
+    # per driving direction of the run pair (benchmark.json runs[].direction)
+    dirs = {x["name"]: x.get("direction") for x in (ds.meta or {}).get("runs", [])}
+    rd = [dirs.get(r_) for r_ in ds.runs("test")]
+    if all(rd):
+        R = len(rd)
+        for name, same in (("same_direction", True), ("opposite_direction", False)):
+            pairs = [(i, j) for i in range(R) for j in range(R) if i != j and (rd[i] == rd[j]) == same]
+            if pairs:
+                q = evaluate_recall(descs, locs, 25.0, pairs=pairs)
+                r[name] = {k: q[k] for k in ("recall_at_1", "recall_at_1pct", "n_pairs", "n_queries")}
     return r
 
 
