@@ -288,6 +288,44 @@ impl Layout {
     }
 }
 
+/// Edits of the layer table of a valid blob: each gives a copy with field `f`
+/// (a `rec` offset) of record `i` changed, the CRC recomputed.
+struct RecordEdits<'a> {
+    blob: &'a [u8],
+    layout: Layout,
+}
+
+impl<'a> RecordEdits<'a> {
+    fn of(blob: &'a [u8]) -> RecordEdits<'a> {
+        RecordEdits {
+            blob,
+            layout: Layout::of(blob),
+        }
+    }
+    /// The intact value of the word field `f` of record `i`.
+    fn get(&self, i: usize, f: usize) -> u32 {
+        u32_at(self.blob, self.layout.rec(i, f))
+    }
+    fn byte(&self, i: usize, f: usize, v: u8) -> Vec<u8> {
+        mutated(self.blob, |x| x[self.layout.rec(i, f)] = v)
+    }
+    fn word(&self, i: usize, f: usize, v: u32) -> Vec<u8> {
+        mutated(self.blob, |x| set_u32(x, self.layout.rec(i, f), v))
+    }
+    fn float(&self, i: usize, f: usize, v: f32) -> Vec<u8> {
+        mutated(self.blob, |x| set_f32(x, self.layout.rec(i, f), v))
+    }
+    /// Records `i` and `j` swapped.
+    fn swap(&self, i: usize, j: usize) -> Vec<u8> {
+        mutated(self.blob, |x| {
+            let (a, c) = (self.layout.rec(i, 0), self.layout.rec(j, 0));
+            let ri: Vec<u8> = x[a..a + RECORD_LEN].to_vec();
+            x.copy_within(c..c + RECORD_LEN, a);
+            x[c..c + RECORD_LEN].copy_from_slice(&ri);
+        })
+    }
+}
+
 /// The configuration and layers of a valid blob, to reassemble it differently.
 fn disassemble(b: &[u8]) -> (ModelConfig, Vec<LayerData>) {
     let buf = Buf::new(b);
@@ -879,129 +917,124 @@ fn hostile_configurations() {
 fn hostile_layer_tables() {
     use FormatError::*;
     let b = tiny_blob(Precision::Binary, RealDtype::F32);
-    let l = Layout::of(&b);
-    assert_eq!(l.layers, 12);
-    let at = |i: usize, f: usize| l.rec(i, f);
-    let byte = |i: usize, f: usize, v: u8| mutated(&b, |x| x[at(i, f)] = v);
-    let word = |i: usize, f: usize, v: u32| mutated(&b, |x| set_u32(x, at(i, f), v));
-    let float = |i: usize, f: usize, v: f32| mutated(&b, |x| set_f32(x, at(i, f), v));
-    let get = |i: usize, f: usize| u32_at(&b, at(i, f));
-    let swap = |i: usize, j: usize| {
-        mutated(&b, |x| {
-            let (a, c) = (at(i, 0), at(j, 0));
-            let ri: Vec<u8> = x[a..a + RECORD_LEN].to_vec();
-            x.copy_within(c..c + RECORD_LEN, a);
-            x[c..c + RECORD_LEN].copy_from_slice(&ri);
-        })
-    };
+    let t = RecordEdits::of(&b);
+    assert_eq!(t.layout.layers, 12);
     macro_rules! table {
         ($case:expr, $bytes:expr, $index:expr) => {
             expect_err!($case, $bytes, BadLayerTable { index, .. } if index == $index)
         };
     }
     // Order, kind, block.
-    table!("Embed1 and Embed2 swapped", swap(0, 1), 0);
-    table!("SaQ and SaV swapped", swap(8, 9), 8);
-    table!("Fuse and Pt1 swapped", swap(6, 11), 6);
-    table!("kind 13", byte(11, rec::KIND, 13), 11);
-    table!("kind 255", byte(5, rec::KIND, 255), 5);
-    table!("kind Head in place of Fuse", byte(11, rec::KIND, 12), 11);
-    table!("block 1 on SaQ of block 0", byte(8, rec::BLOCK, 1), 8);
-    table!("block 255 on SaT", byte(10, rec::BLOCK, 255), 10);
-    table!("block 1 on Embed1", byte(0, rec::BLOCK, 1), 0);
+    table!("Embed1 and Embed2 swapped", t.swap(0, 1), 0);
+    table!("SaQ and SaV swapped", t.swap(8, 9), 8);
+    table!("Fuse and Pt1 swapped", t.swap(6, 11), 6);
+    table!("kind 13", t.byte(11, rec::KIND, 13), 11);
+    table!("kind 255", t.byte(5, rec::KIND, 255), 5);
+    table!("kind Head in place of Fuse", t.byte(11, rec::KIND, 12), 11);
+    table!("block 1 on SaQ of block 0", t.byte(8, rec::BLOCK, 1), 8);
+    table!("block 255 on SaT", t.byte(10, rec::BLOCK, 255), 10);
+    table!("block 1 on Embed1", t.byte(0, rec::BLOCK, 1), 0);
     // Sizes.
-    table!("c_in + 1", word(0, rec::C_IN, 4), 0);
-    table!("c_in 0", word(7, rec::C_IN, 0), 7);
-    table!("c_out u32::MAX", word(4, rec::C_OUT, u32::MAX), 4);
-    table!("c_out 0x8000_0000", word(11, rec::C_OUT, 1 << 31), 11);
+    table!("c_in + 1", t.word(0, rec::C_IN, 4), 0);
+    table!("c_in 0", t.word(7, rec::C_IN, 0), 7);
+    table!("c_out u32::MAX", t.word(4, rec::C_OUT, u32::MAX), 4);
+    table!("c_out 0x8000_0000", t.word(11, rec::C_OUT, 1 << 31), 11);
     // Encodings and binarizers.
-    table!("binary Pt1 as real f32", byte(6, rec::ENCODING, 0), 6);
-    table!("real Embed1 as binary", byte(0, rec::ENCODING, 3), 0);
+    table!("binary Pt1 as real f32", t.byte(6, rec::ENCODING, 0), 6);
+    table!("real Embed1 as binary", t.byte(0, rec::ENCODING, 3), 0);
     table!(
         "real Embed1 as f16 in an f32 blob",
-        byte(0, rec::ENCODING, 1),
+        t.byte(0, rec::ENCODING, 1),
         0
     );
-    table!("encoding 255", byte(10, rec::ENCODING, 255), 10);
+    table!("encoding 255", t.byte(10, rec::ENCODING, 255), 10);
     table!(
         "SaT with the step binarizer",
-        byte(10, rec::BINARIZER, 2),
+        t.byte(10, rec::BINARIZER, 2),
         10
     );
-    table!("Pt1 with the sign binarizer", byte(6, rec::BINARIZER, 1), 6);
-    table!("Fuse with no binarizer", byte(11, rec::BINARIZER, 0), 11);
-    table!("binarizer 255", byte(7, rec::BINARIZER, 255), 7);
+    table!(
+        "Pt1 with the sign binarizer",
+        t.byte(6, rec::BINARIZER, 1),
+        6
+    );
+    table!("Fuse with no binarizer", t.byte(11, rec::BINARIZER, 0), 11);
+    table!("binarizer 255", t.byte(7, rec::BINARIZER, 255), 7);
     table!(
         "a real layer with a binarizer",
-        byte(1, rec::BINARIZER, 2),
+        t.byte(1, rec::BINARIZER, 2),
         1
     );
     // Alpha and threshold.
     expect_err!(
         "alpha NaN",
-        float(6, rec::ALPHA, f32::NAN),
+        t.float(6, rec::ALPHA, f32::NAN),
         NonFinite { index: 6 }
     );
     expect_err!(
         "alpha inf",
-        float(11, rec::ALPHA, f32::INFINITY),
+        t.float(11, rec::ALPHA, f32::INFINITY),
         NonFinite { index: 11 }
     );
     expect_err!(
         "threshold NaN",
-        float(8, rec::THRESHOLD, f32::NAN),
+        t.float(8, rec::THRESHOLD, f32::NAN),
         NonFinite { index: 8 }
     );
     expect_err!(
         "threshold -inf on a real layer",
-        float(0, rec::THRESHOLD, f32::NEG_INFINITY),
+        t.float(0, rec::THRESHOLD, f32::NEG_INFINITY),
         NonFinite { index: 0 }
     );
-    table!("negative alpha", float(7, rec::ALPHA, -1.0), 7);
-    table!("alpha on a real layer", float(0, rec::ALPHA, 0.5), 0);
+    table!("negative alpha", t.float(7, rec::ALPHA, -1.0), 7);
+    table!("alpha on a real layer", t.float(0, rec::ALPHA, 0.5), 0);
     table!(
         "threshold on a real layer",
-        float(3, rec::THRESHOLD, 1.0),
+        t.float(3, rec::THRESHOLD, 1.0),
         3
     );
     // Reserved.
-    table!("reserved 1", word(3, rec::RESERVED, 1), 3);
+    table!("reserved 1", t.word(3, rec::RESERVED, 1), 3);
     table!(
         "reserved on the last record",
-        word(11, rec::RESERVED, u32::MAX),
+        t.word(11, rec::RESERVED, u32::MAX),
         11
     );
     // Section lengths.
     table!(
         "weight_len + 16",
-        word(0, rec::WEIGHT_LEN, get(0, rec::WEIGHT_LEN) + 16),
+        t.word(0, rec::WEIGHT_LEN, t.get(0, rec::WEIGHT_LEN) + 16),
         0
     );
     table!(
         "weight_len - 4",
-        word(9, rec::WEIGHT_LEN, get(9, rec::WEIGHT_LEN) - 4),
+        t.word(9, rec::WEIGHT_LEN, t.get(9, rec::WEIGHT_LEN) - 4),
         9
     );
-    table!("weight_len u32::MAX", word(3, rec::WEIGHT_LEN, u32::MAX), 3);
-    table!("weight_len 0", word(6, rec::WEIGHT_LEN, 0), 6);
+    table!(
+        "weight_len u32::MAX",
+        t.word(3, rec::WEIGHT_LEN, u32::MAX),
+        3
+    );
+    table!("weight_len 0", t.word(6, rec::WEIGHT_LEN, 0), 6);
     table!(
         "scale section on a real f32 layer",
-        word(1, rec::SCALE_LEN, 16),
+        t.word(1, rec::SCALE_LEN, 16),
         1
     );
     table!(
         "no scale section on a binary layer",
-        word(7, rec::SCALE_LEN, 0),
+        t.word(7, rec::SCALE_LEN, 0),
         7
     );
     table!(
         "shift_len - 4",
-        word(6, rec::SHIFT_LEN, get(6, rec::SHIFT_LEN) - 4),
+        t.word(6, rec::SHIFT_LEN, t.get(6, rec::SHIFT_LEN) - 4),
         6
     );
     table!(
         "shift_len 0x7fff_fff0",
-        word(5, rec::SHIFT_LEN, 0x7FFF_FFF0),
+        t.word(5, rec::SHIFT_LEN, 0x7FFF_FFF0),
         5
     );
 }
@@ -1010,10 +1043,8 @@ fn hostile_layer_tables() {
 fn hostile_section_offsets() {
     use FormatError::*;
     let b = tiny_blob(Precision::Binary, RealDtype::F32);
-    let l = Layout::of(&b);
-    let at = |i: usize, f: usize| l.rec(i, f);
-    let word = |i: usize, f: usize, v: u32| mutated(&b, |x| set_u32(x, at(i, f), v));
-    let get = |i: usize, f: usize| u32_at(&b, at(i, f));
+    let t = RecordEdits::of(&b);
+    let l = &t.layout;
     let last = l.layers - 1;
     let body_end = (l.len - 4) as u32;
     macro_rules! out_of_range {
@@ -1023,58 +1054,62 @@ fn hostile_section_offsets() {
     }
     out_of_range!(
         "weight_off 0xFFFF_FFF0",
-        word(0, rec::WEIGHT_OFF, 0xFFFF_FFF0),
+        t.word(0, rec::WEIGHT_OFF, 0xFFFF_FFF0),
         0
     );
-    out_of_range!("weight_off u32::MAX", word(2, rec::WEIGHT_OFF, u32::MAX), 2);
+    out_of_range!(
+        "weight_off u32::MAX",
+        t.word(2, rec::WEIGHT_OFF, u32::MAX),
+        2
+    );
     out_of_range!(
         "weight_off misaligned by 4",
-        word(2, rec::WEIGHT_OFF, get(2, rec::WEIGHT_OFF) + 4),
+        t.word(2, rec::WEIGHT_OFF, t.get(2, rec::WEIGHT_OFF) + 4),
         2
     );
     out_of_range!(
         "scale_off misaligned by 1",
-        word(7, rec::SCALE_OFF, get(7, rec::SCALE_OFF) + 1),
+        t.word(7, rec::SCALE_OFF, t.get(7, rec::SCALE_OFF) + 1),
         7
     );
     out_of_range!(
         "shift_off misaligned by 8",
-        word(10, rec::SHIFT_OFF, get(10, rec::SHIFT_OFF) + 8),
+        t.word(10, rec::SHIFT_OFF, t.get(10, rec::SHIFT_OFF) + 8),
         10
     );
     out_of_range!(
         "weight_off at the blob end",
-        word(5, rec::WEIGHT_OFF, l.len as u32 & !15),
+        t.word(5, rec::WEIGHT_OFF, l.len as u32 & !15),
         5
     );
     out_of_range!(
         "weight_off 0 (over the header)",
-        word(1, rec::WEIGHT_OFF, 0),
+        t.word(1, rec::WEIGHT_OFF, 0),
         1
     );
     out_of_range!(
         "weight_off 16 (over the header)",
-        word(3, rec::WEIGHT_OFF, 16),
+        t.word(3, rec::WEIGHT_OFF, 16),
         3
     );
     out_of_range!(
         "weight_off over the layer table",
-        word(4, rec::WEIGHT_OFF, l.table_off as u32),
+        t.word(4, rec::WEIGHT_OFF, l.table_off as u32),
         4
     );
     out_of_range!(
         "shift_off just below data_off",
-        word(0, rec::SHIFT_OFF, l.data_off as u32 - 16),
+        t.word(0, rec::SHIFT_OFF, l.data_off as u32 - 16),
         0
     );
     // The last section moved by 16 runs into the CRC.
     out_of_range!(
         "last section over the CRC",
-        word(last, rec::SHIFT_OFF, get(last, rec::SHIFT_OFF) + 16),
+        t.word(last, rec::SHIFT_OFF, t.get(last, rec::SHIFT_OFF) + 16),
         last as u8
     );
     assert_eq!(
-        get(last, rec::SHIFT_OFF) + get(last, rec::SHIFT_LEN),
+        t.get(last, rec::SHIFT_OFF) + t.get(last, rec::SHIFT_LEN),
         body_end,
         "the tiny blob ends with the last section"
     );
@@ -1094,7 +1129,7 @@ fn hostile_section_offsets() {
 
     // Sections overlapping each other inside the data area: FORMAT.md allows
     // it (read-only views), so this is another valid model, not an error.
-    let same = word(1, rec::SHIFT_OFF, get(0, rec::SHIFT_OFF));
+    let same = t.word(1, rec::SHIFT_OFF, t.get(0, rec::SHIFT_OFF));
     assert_eq!(parse("Embed2's shift on Embed1's", &same), Ok(()));
 }
 

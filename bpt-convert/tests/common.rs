@@ -6,10 +6,34 @@ use bpt_convert::checkpoint::Checkpoint;
 use bpt_convert::convert::{convert, Options};
 use bpt_core::Precision;
 use std::path::PathBuf;
+use std::process::{Command, Output};
 
 /// The repository root.
 pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// The `bpt-convert` executable.
+pub fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_bpt-convert"))
+}
+
+/// Runs `cmd`, asserting that it succeeds (the failure shows its stderr).
+pub fn run_ok(cmd: &mut Command) -> Output {
+    let o = cmd.output().expect("run bpt-convert");
+    assert!(
+        o.status.success(),
+        "command failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    o
+}
+
+/// Runs `cmd`, asserting that it exits with code 1; returns its stderr.
+pub fn run_err(cmd: &mut Command) -> String {
+    let o = cmd.output().expect("run bpt-convert");
+    assert_eq!(o.status.code(), Some(1), "expected exit 1");
+    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 /// Options of the small fixture configuration.

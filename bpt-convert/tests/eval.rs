@@ -1,32 +1,18 @@
 //! `eval` protocol, the handcrafted baselines and the loop-closure demo.
 
+mod common;
+
 use bpt_convert::baseline::{m2dp, ScanContext};
 use bpt_convert::blobfile::AlignedBytes;
-use bpt_convert::checkpoint::Checkpoint;
-use bpt_convert::convert::{convert, Options};
 use bpt_convert::demo::{self, DemoConfig, Threshold};
 use bpt_convert::eval::{self, DbMode, LayoutOptions, RunPositions, TestRule};
 use bpt_core::Precision;
+use common::{bin, root, run_err, run_ok, small_opts};
 use std::path::{Path, PathBuf};
-use std::process::Command;
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
 
 /// The random-weight small fixture model (64 / 32 centroids, d_out 80).
 fn small_blob() -> AlignedBytes {
-    let ck = Checkpoint::load(&root().join("tests/fixtures/ckpt/small.safetensors"))
-        .expect("fixture checkpoint");
-    let opts = Options {
-        precision: Precision::Binary,
-        s1_points: 64,
-        s1_k: 8,
-        s2_points: 32,
-        s2_k: 8,
-        ..Options::default()
-    };
-    AlignedBytes::new(&convert(&ck, &opts).expect("conversion").blob)
+    common::blob("small.safetensors", &small_opts(Precision::Binary))
 }
 
 fn tmpdir(name: &str) -> PathBuf {
@@ -356,24 +342,21 @@ fn bpt_layout_and_cli_eval() {
     let model = dir.join("small.bpt");
     std::fs::write(&model, small_blob().bytes()).unwrap();
     let png = dir.join("recall.png");
-    let out = Command::new(env!("CARGO_BIN_EXE_bpt-convert"))
-        .args([
+    // `bpt-convert eval <model> --dataset <dataset>`; each call adds the rest.
+    let eval_cli = |dataset: &Path| {
+        let mut c = bin();
+        c.args([
             "eval",
             model.to_str().unwrap(),
             "--dataset",
-            data.to_str().unwrap(),
-            "--json",
-            "--threads",
-            "2",
-            "--plot",
-        ])
-        .arg(&png)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+            dataset.to_str().unwrap(),
+        ]);
+        c
+    };
+    let out = run_ok(
+        eval_cli(&data)
+            .args(["--json", "--threads", "2", "--plot"])
+            .arg(&png),
     );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
     assert_eq!(v["recall_at_n"].as_array().unwrap().len(), 25);
@@ -394,22 +377,7 @@ fn bpt_layout_and_cli_eval() {
     assert_eq!(&png_bytes[..8], b"\x89PNG\r\n\x1a\n");
 
     // Text mode, M2DP baseline.
-    let out = Command::new(env!("CARGO_BIN_EXE_bpt-convert"))
-        .args([
-            "eval",
-            model.to_str().unwrap(),
-            "--dataset",
-            data.to_str().unwrap(),
-            "--baseline",
-            "m2dp",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = run_ok(eval_cli(&data).args(["--baseline", "m2dp"]));
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(
         text.contains("BPT") && text.contains("m2dp") && text.contains("recall@1%"),
@@ -417,17 +385,7 @@ fn bpt_layout_and_cli_eval() {
     );
 
     // Not a dataset: exit 1 with a message.
-    let out = Command::new(env!("CARGO_BIN_EXE_bpt-convert"))
-        .args([
-            "eval",
-            model.to_str().unwrap(),
-            "--dataset",
-            dir.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("error:"));
+    assert!(run_err(&mut eval_cli(&dir)).contains("error:"));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -588,25 +546,17 @@ fn demo_on_a_tiny_sequence() {
     let model_path = dir.join("small.bpt");
     std::fs::write(&model_path, blob.bytes()).unwrap();
     let png = dir.join("demo.png");
-    let out = Command::new(env!("CARGO_BIN_EXE_bpt-convert"))
-        .args([
-            "demo",
-            "--model",
-            model_path.to_str().unwrap(),
-            "--sequence",
-            seq_dir.to_str().unwrap(),
-            "--exclude",
-            "4",
-            "--png",
-        ])
-        .arg(&png)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let demo_args = [
+        "--model",
+        model_path.to_str().unwrap(),
+        "--sequence",
+        seq_dir.to_str().unwrap(),
+        "--exclude",
+        "4",
+        "--png",
+        png.to_str().unwrap(),
+    ];
+    let out = run_ok(bin().arg("demo").args(demo_args));
     let text = String::from_utf8_lossy(&out.stdout);
     for want in [
         "recall",
@@ -620,38 +570,19 @@ fn demo_on_a_tiny_sequence() {
     }
     assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
     // JSON mode.
-    let out = Command::new(env!("CARGO_BIN_EXE_bpt-convert"))
-        .args([
-            "demo",
-            "--json",
-            "--model",
-            model_path.to_str().unwrap(),
-            "--sequence",
-            seq_dir.to_str().unwrap(),
-            "--exclude",
-            "4",
-            "--png",
-        ])
-        .arg(&png)
-        .output()
-        .unwrap();
-    assert!(out.status.success());
+    let out = run_ok(bin().args(["demo", "--json"]).args(demo_args));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["frames"], 26);
     assert_eq!(v["revisiting_frames"], 10);
     // A missing model is a clear error.
-    let out = Command::new(env!("CARGO_BIN_EXE_bpt-convert"))
-        .args([
-            "demo",
-            "--model",
-            dir.join("nope.bpt").to_str().unwrap(),
-            "--sequence",
-            seq_dir.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("not found"));
+    let e = run_err(bin().args([
+        "demo",
+        "--model",
+        dir.join("nope.bpt").to_str().unwrap(),
+        "--sequence",
+        seq_dir.to_str().unwrap(),
+    ]));
+    assert!(e.contains("not found"));
     let _ = std::fs::remove_dir_all(&dir);
 }
 

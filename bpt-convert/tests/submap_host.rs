@@ -4,33 +4,28 @@
 //! real scans, the `submap` / `dataset` / `describe --raw` CLI with its edge
 //! cases, and accumulation on a synthetic posed sequence of a static scene.
 
+mod common;
+#[path = "../../bpt-rt/tests/support/submap_case.rs"]
+mod submap_case;
+
 use bpt_convert::accumulate::{
     self, centre_index, lidar_poses, mat_mul, merged_cloud, parse_kitti_calib, read_poses,
     read_scan, rigid_inverse, transform_point, travelled, Accumulator, Mat4, ScanFormat, IDENTITY,
 };
 use bpt_convert::cloud::{self, CloudFormat};
-use bpt_rt::submap::{
-    submap_scratch_bytes, GroundMode, OutOfBox, Reduce, ScaleMode, SubmapBuilder, SubmapConfig,
-    SubmapStats,
-};
+use bpt_rt::submap::{submap_scratch_bytes, SubmapBuilder, SubmapConfig, SubmapStats};
+use common::{bin, root, run_err, run_ok};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
+use submap_case::{assert_same_points, bits, check_stats, load_case_file, read_points};
 
 type P = [f32; 3];
 
 // ---------------------------------------------------------------- helpers
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
 fn real_dir() -> PathBuf {
     root().join("tests/fixtures/real")
-}
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_bpt-convert"))
 }
 
 fn tmpdir(name: &str) -> PathBuf {
@@ -38,32 +33,6 @@ fn tmpdir(name: &str) -> PathBuf {
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
-}
-
-fn run_ok(cmd: &mut Command) -> Output {
-    let o = cmd.output().expect("run bpt-convert");
-    assert!(
-        o.status.success(),
-        "command failed: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    o
-}
-
-fn run_err(cmd: &mut Command) -> String {
-    let o = cmd.output().expect("run bpt-convert");
-    assert_eq!(o.status.code(), Some(1), "expected exit 1");
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn read_f32_bin(path: &Path) -> Vec<P> {
-    let b = std::fs::read(path).unwrap();
-    b.chunks_exact(12)
-        .map(|c| {
-            let f = |i: usize| f32::from_le_bytes([c[i], c[i + 1], c[i + 2], c[i + 3]]);
-            [f(0), f(4), f(8)]
-        })
-        .collect()
 }
 
 /// A PointNetVLAD float64 `.bin`, checked to be exactly representable in f32.
@@ -92,20 +61,6 @@ fn write_kitti_bin(path: &Path, pts: &[P]) {
     std::fs::write(path, b).unwrap();
 }
 
-fn bits(v: &[P]) -> Vec<u32> {
-    v.iter().flatten().map(|x| x.to_bits()).collect()
-}
-
-fn assert_same_points(got: &[P], want: &[P], what: &str) {
-    assert_eq!(got.len(), want.len(), "{what}: length");
-    if let Some(i) = (0..got.len()).find(|&i| bits(&got[i..=i]) != bits(&want[i..=i])) {
-        panic!(
-            "{what}: differs from the reference at point {i}: {:?} vs {:?}",
-            got[i], want[i]
-        );
-    }
-}
-
 fn stats_of(o: &Output) -> serde_json::Value {
     let s = String::from_utf8_lossy(&o.stdout);
     serde_json::from_str(s.lines().last().expect("json line")).expect("json")
@@ -121,75 +76,12 @@ struct Case {
 }
 
 fn load_case(name: &str) -> Case {
-    let text = std::fs::read_to_string(real_dir().join(format!("{name}.cfg"))).expect("cfg");
-    let mut kv = HashMap::new();
-    for line in text.lines() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let (k, v) = line.split_once(' ').expect("key value");
-        kv.insert(k.to_string(), v.trim().to_string());
-    }
-    let f = |k: &str| -> f32 { kv[k].parse().unwrap_or_else(|_| panic!("{k}")) };
-    let u = |k: &str| -> usize { kv[k].parse().unwrap_or_else(|_| panic!("{k}")) };
-    let ground = match kv["ground"].as_str() {
-        "none" => GroundMode::None,
-        "height" => GroundMode::Height { z: f("ground_z") },
-        "plane" => GroundMode::Plane {
-            iterations: u("plane_iterations") as u32,
-            inlier_dist: f("plane_inlier_dist"),
-            min_normal_z: f("plane_min_normal_z"),
-            max_height: f("plane_max_height"),
-            seed: kv["plane_seed"].parse().expect("seed"),
-        },
-        g => panic!("ground {g}"),
-    };
-    let scale = match kv["scale"].as_str() {
-        "mean_distance" => ScaleMode::MeanDistance {
-            target: f("scale_value"),
-        },
-        "max_abs" => ScaleMode::MaxAbs,
-        "half_extent" => ScaleMode::HalfExtent {
-            half_extent: f("scale_value"),
-        },
-        s => panic!("scale {s}"),
-    };
-    let flip: Vec<bool> = kv["flip"].split_whitespace().map(|b| b == "1").collect();
-    let cfg = SubmapConfig {
-        n_points: u("n_points"),
-        range_min: f("range_min"),
-        range_max: f("range_max"),
-        z_min: f("z_min"),
-        z_max: f("z_max"),
-        ground,
-        voxel_size: f("voxel_size"),
-        max_voxels: u("max_voxels"),
-        reduce: match kv["reduce"].as_str() {
-            "grid" => Reduce::GridSearch,
-            "stride" => Reduce::Stride,
-            r => panic!("reduce {r}"),
-        },
-        scale,
-        out_of_box: match kv["out_of_box"].as_str() {
-            "refill" => OutOfBox::Refill,
-            "clamp" => OutOfBox::Clamp,
-            "keep" => OutOfBox::Keep,
-            o => panic!("out_of_box {o}"),
-        },
-        flip: [flip[0], flip[1], flip[2]],
-    };
+    let c = load_case_file(&real_dir().join(format!("{name}.cfg")));
     Case {
-        cfg,
-        scans: kv["scan"].split_whitespace().map(String::from).collect(),
-        poses: kv.get("poses").cloned(),
-        expect: kv
-            .iter()
-            .filter_map(|(k, v)| {
-                k.strip_prefix("expect.")
-                    .map(|k| (k.to_string(), v.clone()))
-            })
-            .collect(),
+        cfg: c.cfg,
+        scans: c.kv["scan"].split_whitespace().map(String::from).collect(),
+        poses: c.kv.get("poses").cloned(),
+        expect: c.expect,
     }
 }
 
@@ -202,60 +94,6 @@ const REAL_CASES: [&str; 7] = [
     "os1_128_f2_none_keep",
     "os1_128_accum3",
 ];
-
-fn check_stats(st: &SubmapStats, e: &HashMap<String, String>, what: &str) {
-    let int = |k: &str| -> u64 { e[k].parse().unwrap_or_else(|_| panic!("{k}")) };
-    let checks: [(&str, u64); 16] = [
-        ("points_pushed", st.points_pushed),
-        ("non_finite", st.non_finite),
-        ("cropped", st.cropped),
-        ("binned_points", st.binned_points),
-        ("dropped_overflow", st.dropped_overflow),
-        ("coarsenings", u64::from(st.coarsenings)),
-        ("voxels", st.voxels as u64),
-        ("ground_voxels", st.ground_voxels as u64),
-        ("ground_points", st.ground_points),
-        ("kept_voxels", st.kept_voxels as u64),
-        ("cells", st.cells as u64),
-        ("padded", st.padded as u64),
-        ("duplicated", st.duplicated as u64),
-        ("out_of_box", st.out_of_box as u64),
-        ("refilled", st.refilled as u64),
-        ("clamped", st.clamped as u64),
-    ];
-    for (k, v) in checks {
-        assert_eq!(v, int(k), "{what}: stats.{k}");
-    }
-    let f64s = |k: &str| -> Vec<f64> {
-        e[k].split_whitespace()
-            .map(|x| x.parse().expect(k))
-            .collect()
-    };
-    assert_eq!(
-        st.voxel_size,
-        f64s("voxel_size")[0] as f32,
-        "{what}: voxel_size"
-    );
-    assert_eq!(
-        st.grid_size,
-        f64s("grid_size")[0] as f32,
-        "{what}: grid_size"
-    );
-    assert_eq!(st.centroid.to_vec(), f64s("centroid"), "{what}: centroid");
-    assert_eq!(
-        st.scale_divisor.to_bits(),
-        f64s("scale_divisor")[0].to_bits(),
-        "{what}: scale_divisor"
-    );
-    match (st.plane, e["plane"].as_str()) {
-        (None, "none") => {}
-        (Some(p), s) if s != "none" => {
-            let want: Vec<f32> = f64s("plane").iter().map(|&x| x as f32).collect();
-            assert_eq!(p.to_vec(), want, "{what}: plane");
-        }
-        (p, s) => panic!("{what}: plane {p:?} vs {s}"),
-    }
-}
 
 fn load_scans(c: &Case) -> Vec<Vec<P>> {
     c.scans
@@ -296,7 +134,7 @@ fn real_scans_match_the_numpy_reference_bit_for_bit() {
         let c = load_case(name);
         let scans = load_scans(&c);
         let (out, st) = build_case(&c, &scans);
-        let want = read_f32_bin(&real_dir().join(format!("{name}.out.bin")));
+        let want = read_points(&real_dir().join(format!("{name}.out.bin")));
         assert_same_points(&out, &want, name);
         check_stats(&st, &c.expect, name);
         assert!(out.iter().flatten().all(|v| v.is_finite()), "{name}");
@@ -347,7 +185,7 @@ fn real_scans_do_not_depend_on_chunking_or_order() {
     for name in ["vlp16_default", "os1_32_coarse_clamp", "os1_128_f0_default"] {
         let c = load_case(name);
         let scan = load_scans(&c).remove(0);
-        let want = read_f32_bin(&real_dir().join(format!("{name}.out.bin")));
+        let want = read_points(&real_dir().join(format!("{name}.out.bin")));
         let mut scratch = vec![0u8; submap_scratch_bytes(&c.cfg)];
         let mut b = SubmapBuilder::new(c.cfg, &mut scratch).unwrap();
         let mut out = vec![[0f32; 3]; c.cfg.n_points];
@@ -375,7 +213,7 @@ fn real_scans_do_not_depend_on_chunking_or_order() {
     // The accumulated case too: scans in any order, shuffled inside.
     let c = load_case("os1_128_accum3");
     let scans = load_scans(&c);
-    let want = read_f32_bin(&real_dir().join("os1_128_accum3.out.bin"));
+    let want = read_points(&real_dir().join("os1_128_accum3.out.bin"));
     let track = read_poses(&real_dir().join("os1_128_poses.txt")).unwrap();
     let poses = lidar_poses(&track, None);
     let mut scratch = vec![0u8; submap_scratch_bytes(&c.cfg)];
@@ -409,7 +247,7 @@ fn cli_submap_of_real_scans_equals_the_reference() {
             .arg("--json"),
     );
     assert_eq!(std::fs::metadata(&out).unwrap().len(), 4096 * 24);
-    let want = read_f32_bin(&real_dir().join("vlp16_default.out.bin"));
+    let want = read_points(&real_dir().join("vlp16_default.out.bin"));
     assert_same_points(&read_pnv(&out), &want, "cli vlp16");
     let js = stats_of(&o);
     assert_eq!(js["duplicated"], 33);
@@ -465,7 +303,7 @@ fn cli_submap_of_real_scans_equals_the_reference() {
             .arg("-o")
             .arg(&out2),
     );
-    let want = read_f32_bin(&real_dir().join("os1_128_accum3.out.bin"));
+    let want = read_points(&real_dir().join("os1_128_accum3.out.bin"));
     assert_same_points(&read_pnv(&out2), &want, "cli accum3");
     let _ = std::fs::remove_dir_all(&d);
 }
@@ -589,7 +427,7 @@ fn cli_edge_cases() {
 fn raw_to_submap_is_the_default_builder() {
     let scan = read_scan(&real_dir().join("os1_128_f0.npy"), ScanFormat::Auto).unwrap();
     let got = accumulate::raw_to_submap(&scan).unwrap();
-    let want = read_f32_bin(&real_dir().join("os1_128_f0_default.out.bin"));
+    let want = read_points(&real_dir().join("os1_128_f0_default.out.bin"));
     assert_same_points(&got, &want, "raw_to_submap");
     assert!(accumulate::raw_to_submap(&[]).is_err());
     assert_eq!(
