@@ -5,21 +5,19 @@
 //! choice is made at compile time from `cfg(target_feature = "neon")`, and
 //! the [`Kernels`] set is only handed out when it holds.
 //!
-//! Every raw-pointer access is bounded by the normalised lengths of
-//! [`bin_args`] / [`GemmShape`]; the `// SAFETY:` comments say which.
+//! The loops around the inner kernels (output tiles, GEMM blocks,
+//! remainders) are the shared ones of [`tiles`] and [`gemm_tiles`]. Every
+//! raw-pointer access is bounded by the clamped lengths of [`BinArgs`] /
+//! [`Gemm`]; the `// SAFETY:` comments say which.
 #![deny(unsafe_op_in_unsafe_fn)]
 
 use core::arch::aarch64::*;
 
-use super::{bias_at, bias_rows, bin_args, scalar, GemmShape, Kernels, Path};
+use super::gemm_tiles::{self, Gemm, GemmRaw, GemmTiles};
+use super::tiles::{self, op, BinArgs, BinKernels};
+use super::{bias_at, scalar, Kernels, Path};
 
-const NEON: Kernels = Kernels {
-    path: Path::Neon,
-    xor_dots: neon_xor_dots,
-    and_dots: neon_and_dots,
-    popcount: neon_popcount,
-    gemm_f32: neon_gemm_f32,
-};
+const NEON: Kernels = tiles::kernels::<Neon>(Path::Neon, gemm_tiles::gemm_f32::<Neon>);
 
 fn has_neon() -> bool {
     cfg!(target_feature = "neon")
@@ -44,25 +42,20 @@ pub(super) fn best() -> Kernels {
 // ---------------------------------------------------------------------------
 // Binary kernels
 
-fn neon_xor_dots(x: &[u32], w: &[u32], stride: usize, nbits: usize, out: &mut [i32]) {
-    let (x, w, out) = bin_args(x, w, stride, out);
-    // SAFETY: reachable only through `NEON`, handed out when the target has
-    // NEON; the lengths are those of `bin_args`.
-    unsafe { dots::<true>(x, w, stride, nbits as i32, out) }
-}
+/// The NEON kernels (binary and f32): reachable only through `NEON`, handed
+/// out when the target has NEON.
+enum Neon {}
 
-fn neon_and_dots(x: &[u32], w: &[u32], stride: usize, out: &mut [i32]) {
-    let (x, w, out) = bin_args(x, w, stride, out);
-    // SAFETY: as in `neon_xor_dots`.
-    unsafe {
-        let px = popcount_neon(x) as i32;
-        dots::<false>(x, w, stride, px, out)
+impl BinKernels for Neon {
+    fn popcount(x: &[u32]) -> u32 {
+        // SAFETY: reachable only through `NEON`, handed out when the target has NEON.
+        unsafe { popcount_neon(x) }
     }
-}
 
-fn neon_popcount(x: &[u32]) -> u32 {
-    // SAFETY: reachable only through `NEON`, handed out when the target has NEON.
-    unsafe { popcount_neon(x) }
+    fn dots<const XOR: bool>(a: BinArgs<'_, '_>, c: i32) {
+        // SAFETY: as in `popcount`.
+        unsafe { dots::<XOR>(a, c) }
+    }
 }
 
 /// Full vectors per byte-counter chunk: 31 * 8 <= 255.
@@ -89,25 +82,6 @@ fn opv<const XOR: bool>(a: uint8x16_t, b: uint8x16_t) -> uint8x16_t {
     }
 }
 
-#[inline(always)]
-fn op<const XOR: bool>(a: u32, b: u32) -> u32 {
-    if XOR {
-        a ^ b
-    } else {
-        a & b
-    }
-}
-
-#[inline(always)]
-fn finish1<const XOR: bool>(pc: u32, c: i32) -> i32 {
-    let two = (pc as i32).wrapping_mul(2);
-    if XOR {
-        c.wrapping_sub(two)
-    } else {
-        two.wrapping_sub(c)
-    }
-}
-
 #[inline]
 #[target_feature(enable = "neon")]
 fn finish4<const XOR: bool>(v: uint32x4_t, c: i32) -> int32x4_t {
@@ -129,23 +103,18 @@ fn merge4(b: [uint8x16_t; 4]) -> uint32x4_t {
 }
 
 /// `out[o] = finish(popcount(op(x, w_o)))`; `c` is `nbits` (XOR) or
-/// `popcount(x)` (AND).
-///
-/// # Safety
-/// NEON is available; `x.len() <= stride`, `w.len() >= out.len() * stride`
-/// (as returned by [`bin_args`]).
+/// `popcount(x)` (AND). Rows of 2 words go to [`packed2`], the rest (and
+/// their last outputs) 4 outputs per tile, each row in full vectors (byte
+/// counters reduced every [`CHUNK_VECS`]) and its last `k % 4` words scalar.
 #[target_feature(enable = "neon")]
-unsafe fn dots<const XOR: bool>(x: &[u32], w: &[u32], stride: usize, c: i32, out: &mut [i32]) {
+fn dots<const XOR: bool>(mut a: BinArgs<'_, '_>, c: i32) {
+    let (x, stride) = (a.x(), a.stride());
     let k = x.len();
-    let n = out.len();
-    if k == 0 {
-        out.fill(finish1::<XOR>(0, c));
-        return;
-    }
-    let mut o = 0;
+    let mut done = 0;
     if k == 2 && stride == 2 {
-        // SAFETY: forwarded contract, with k == stride == 2.
-        o = unsafe { packed2::<XOR>(x, w, c, out) };
+        // SAFETY: `x` has k == stride == 2 words and `w` `out.len()` rows of
+        // them (`BinArgs`).
+        done = unsafe { packed2::<XOR>(x, a.w(), c, a.out()) };
     }
     let full = k / 4 * 4;
     let xp = x.as_ptr();
@@ -153,70 +122,73 @@ unsafe fn dots<const XOR: bool>(x: &[u32], w: &[u32], stride: usize, c: i32, out
         x[full..]
             .iter()
             .zip(&row[full..k])
-            .map(|(&a, &b)| op::<XOR>(a, b).count_ones())
+            .map(|(&a, &b)| op::<XOR, _>(a, b).count_ones())
             .sum()
     };
-    while o + 4 <= n {
-        // SAFETY: rows o .. o + 4 start inside `w` ((o + 3) * stride <
-        // n * stride <= w.len()).
-        let r = unsafe {
-            let r0 = w.as_ptr().add(o * stride);
-            [r0, r0.add(stride), r0.add(2 * stride), r0.add(3 * stride)]
-        };
-        let mut tot = vdupq_n_u32(0);
-        let mut j = 0;
-        while j < full {
-            let end = full.min(j + 4 * CHUNK_VECS);
-            let mut b = [vdupq_n_u8(0); 4];
-            while j < end {
-                // SAFETY: j + 4 <= full <= k <= stride: inside `x` and every row.
-                unsafe {
-                    let xv = ld(xp.add(j));
-                    for (bi, ri) in b.iter_mut().zip(r) {
-                        *bi = vaddq_u8(*bi, vcntq_u8(opv::<XOR>(xv, ld(ri.add(j)))));
+    tiles::dots::<XOR, 4>(
+        a,
+        c,
+        done,
+        (
+            |w4: &[u32], o4: &mut [i32; 4]| {
+                // SAFETY: `w4` holds 4 rows of `stride` words (`tiles::dots`).
+                let r = unsafe {
+                    let r0 = w4.as_ptr();
+                    [r0, r0.add(stride), r0.add(2 * stride), r0.add(3 * stride)]
+                };
+                let mut tot = vdupq_n_u32(0);
+                let mut j = 0;
+                while j < full {
+                    let end = full.min(j + 4 * CHUNK_VECS);
+                    let mut b = [vdupq_n_u8(0); 4];
+                    while j < end {
+                        // SAFETY: j + 4 <= full <= k <= stride: inside `x` and every row.
+                        unsafe {
+                            let xv = ld(xp.add(j));
+                            for (bi, ri) in b.iter_mut().zip(r) {
+                                *bi = vaddq_u8(*bi, vcntq_u8(opv::<XOR>(xv, ld(ri.add(j)))));
+                            }
+                        }
+                        j += 4;
                     }
+                    tot = vaddq_u32(tot, merge4(b));
                 }
-                j += 4;
-            }
-            tot = vaddq_u32(tot, merge4(b));
-        }
-        if full < k {
-            let rows = &w[o * stride..(o + 4) * stride];
-            let t = [
-                tail(rows),
-                tail(&rows[stride..]),
-                tail(&rows[2 * stride..]),
-                tail(&rows[3 * stride..]),
-            ];
-            // SAFETY: `t` has 4 words.
-            tot = vaddq_u32(tot, unsafe { vld1q_u32(t.as_ptr()) });
-        }
-        // SAFETY: o + 4 <= n = out.len().
-        unsafe { vst1q_s32(out.as_mut_ptr().add(o), finish4::<XOR>(tot, c)) };
-        o += 4;
-    }
-    while o < n {
-        let row = &w[o * stride..o * stride + k];
-        let mut tot = 0u32;
-        let mut j = 0;
-        while j < full {
-            let end = full.min(j + 4 * CHUNK_VECS);
-            let mut b = vdupq_n_u8(0);
-            while j < end {
-                // SAFETY: j + 4 <= full <= k: inside `x` and `row`.
-                unsafe {
-                    b = vaddq_u8(
-                        b,
-                        vcntq_u8(opv::<XOR>(ld(xp.add(j)), ld(row.as_ptr().add(j)))),
-                    );
+                if full < k {
+                    let t = [
+                        tail(w4),
+                        tail(&w4[stride..]),
+                        tail(&w4[2 * stride..]),
+                        tail(&w4[3 * stride..]),
+                    ];
+                    // SAFETY: `t` has 4 words.
+                    tot = vaddq_u32(tot, unsafe { vld1q_u32(t.as_ptr()) });
                 }
-                j += 4;
-            }
-            tot += u32::from(vaddlvq_u8(b));
-        }
-        out[o] = finish1::<XOR>(tot + tail(row), c);
-        o += 1;
-    }
+                // SAFETY: `o4` has 4 outputs.
+                unsafe { vst1q_s32(o4.as_mut_ptr(), finish4::<XOR>(tot, c)) };
+            },
+            |row: &[u32]| {
+                let row = &row[..k];
+                let mut tot = 0u32;
+                let mut j = 0;
+                while j < full {
+                    let end = full.min(j + 4 * CHUNK_VECS);
+                    let mut b = vdupq_n_u8(0);
+                    while j < end {
+                        // SAFETY: j + 4 <= full <= k: inside `x` and `row`.
+                        unsafe {
+                            b = vaddq_u8(
+                                b,
+                                vcntq_u8(opv::<XOR>(ld(xp.add(j)), ld(row.as_ptr().add(j)))),
+                            );
+                        }
+                        j += 4;
+                    }
+                    tot += u32::from(vaddlvq_u8(b));
+                }
+                tot + tail(row)
+            },
+        ),
+    )
 }
 
 /// Stride 2: two outputs per vector, four per step. Returns the outputs done.
@@ -277,46 +249,38 @@ unsafe fn popcount_neon(x: &[u32]) -> u32 {
 // ---------------------------------------------------------------------------
 // f32 GEMM: lanes across outputs, vmulq then vaddq (no FMA), ascending i.
 
-fn neon_gemm_f32(
-    x: &[f32],
-    rows: usize,
-    c_in: usize,
-    w: &[f32],
-    c_out: usize,
-    bias: Option<&[f32]>,
-    out: &mut [f32],
-) {
-    let Some(s) = GemmShape::new(x.len(), rows, c_in, w.len(), c_out, out.len()) else {
-        return;
-    };
-    bias_rows(out, s.rows_x, s.rows_out, c_out, bias);
-    let g = Gemm {
-        x: x.as_ptr(),
-        xs: c_in,
-        rows: s.rows_x,
-        k: s.k,
-        w: w.as_ptr(),
-        n: c_out,
-        bias,
-        out: out.as_mut_ptr(),
-    };
-    // SAFETY: reachable only through `NEON`, handed out when the target has
-    // NEON. `GemmShape` guarantees x.len() >= rows_x * c_in,
-    // w.len() >= k * c_out, out.len() >= rows_x * c_out: the contract of `Gemm`.
-    unsafe { gemm_neon(&g) }
+impl GemmTiles for Neon {
+    const LANES: usize = 4;
+
+    #[inline(always)]
+    fn tile<const R: usize, const V: usize>(g: &mut Gemm<'_>, r0: usize, o0: usize) {
+        if g.holds(r0, R, o0, 4 * V) {
+            // SAFETY: reachable only through `NEON`, handed out when the
+            // target has NEON; the tile lies inside `g` (just checked).
+            unsafe { tile::<R, V>(&g.raw(), r0, o0) }
+        }
+    }
+
+    /// Columns `o0 .. n` (< 4): the same sums, one lane at a time.
+    #[inline(always)]
+    fn tail<const R: usize>(g: &mut Gemm<'_>, r0: usize, o0: usize) {
+        for r in r0..r0.saturating_add(R) {
+            for o in o0..g.n() {
+                g.one(r, o);
+            }
+        }
+    }
+
+    fn run(g: &mut Gemm<'_>) {
+        // SAFETY: as in `tile`.
+        unsafe { gemm_neon(g) }
+    }
 }
 
-/// A GEMM with its lengths checked: `x` holds `rows` rows of `xs >= k`
-/// floats, `w` holds `k` rows of `n` floats, `out` `rows` rows of `n`.
-struct Gemm<'b> {
-    x: *const f32,
-    xs: usize,
-    rows: usize,
-    k: usize,
-    w: *const f32,
-    n: usize,
-    bias: Option<&'b [f32]>,
-    out: *mut f32,
+/// Register-blocked 4 x 16 (16 q accumulators), 1 x 32 for single rows.
+#[target_feature(enable = "neon")]
+fn gemm_neon(g: &mut Gemm<'_>) {
+    gemm_tiles::gemm::<Neon, 4>(g)
 }
 
 /// Bias lanes `o .. o + 4` (0 where absent).
@@ -345,7 +309,7 @@ fn bias4(bias: Option<&[f32]>, o: usize) -> float32x4_t {
 /// NEON; `g` as documented; `r0 + R <= g.rows`, `o0 + 4 V <= g.n`.
 #[inline]
 #[target_feature(enable = "neon")]
-unsafe fn tile<const R: usize, const V: usize>(g: &Gemm<'_>, r0: usize, o0: usize) {
+unsafe fn tile<const R: usize, const V: usize>(g: &GemmRaw<'_>, r0: usize, o0: usize) {
     let mut acc = [[vdupq_n_f32(0.0); V]; R];
     for v in 0..V {
         let b = bias4(g.bias, o0 + 4 * v);
@@ -379,64 +343,6 @@ unsafe fn tile<const R: usize, const V: usize>(g: &Gemm<'_>, r0: usize, o0: usiz
     }
 }
 
-/// All row blocks of one column panel of `4V` columns at `o0`.
-///
-/// # Safety
-/// As [`tile`] without the row condition.
-#[inline]
-#[target_feature(enable = "neon")]
-unsafe fn panel<const V: usize>(g: &Gemm<'_>, o0: usize) {
-    let mut r = 0;
-    // SAFETY: every call has r + R <= g.rows.
-    unsafe {
-        while r + 4 <= g.rows {
-            tile::<4, V>(g, r, o0);
-            r += 4;
-        }
-        match g.rows - r {
-            3 => tile::<3, V>(g, r, o0),
-            2 => tile::<2, V>(g, r, o0),
-            1 => tile::<1, V>(g, r, o0),
-            _ => {}
-        }
-    }
-}
-
-/// # Safety
-/// NEON; `g` as documented.
-#[target_feature(enable = "neon")]
-unsafe fn gemm_neon(g: &Gemm<'_>) {
-    let n = g.n;
-    let mut o = 0;
-    // SAFETY: each panel / tile stays within columns 0 .. n and rows 0 .. rows.
-    unsafe {
-        if g.rows == 1 {
-            while o + 32 <= n {
-                tile::<1, 8>(g, 0, o);
-                o += 32;
-            }
-        }
-        while o + 16 <= n {
-            panel::<4>(g, o);
-            o += 16;
-        }
-        while o + 4 <= n {
-            panel::<1>(g, o);
-            o += 4;
-        }
-        // Columns o .. n (< 4): the same sums, one lane at a time.
-        for r in 0..g.rows {
-            for c in o..n {
-                let mut acc = bias_at(g.bias, c);
-                for i in 0..g.k {
-                    acc += *g.x.add(r * g.xs + i) * *g.w.add(i * g.n + c);
-                }
-                *g.out.add(r * g.n + c) = acc;
-            }
-        }
-    }
-}
-
 // ---------------------------------------------------------------------------
 // Throughput probes for the benchmarks (the "peak" the kernels are rated
 // against). Not used by the kernels: the kernels never use FMA.
@@ -447,31 +353,28 @@ const CHAINS: usize = 16;
 
 #[target_feature(enable = "neon")]
 fn fma_loop(iters: usize) -> f32 {
-    let a = vdupq_n_f32(0.999_999_9);
-    let b = vdupq_n_f32(1.0e-7);
-    let mut acc = [vdupq_n_f32(1.0); CHAINS];
-    for (i, v) in acc.iter_mut().enumerate() {
-        *v = vdupq_n_f32(1.0 + i as f32);
-    }
-    for _ in 0..iters {
-        for v in acc.iter_mut() {
-            *v = vfmaq_f32(b, *v, a);
-        }
-    }
-    acc.iter().map(|&v| vaddvq_f32(v)).sum()
+    let (a, b) = (vdupq_n_f32(0.999_999_9), vdupq_n_f32(1.0e-7));
+    chains(iters, |v| vfmaq_f32(b, v, a))
 }
 
 #[target_feature(enable = "neon")]
 fn mul_add_loop(iters: usize) -> f32 {
-    let a = vdupq_n_f32(0.999_999_9);
-    let b = vdupq_n_f32(1.0e-7);
+    let (a, b) = (vdupq_n_f32(0.999_999_9), vdupq_n_f32(1.0e-7));
+    chains(iters, |v| vaddq_f32(vmulq_f32(v, a), b))
+}
+
+/// [`CHAINS`] independent accumulators, `step` applied `iters` times to
+/// each; their sum.
+#[inline]
+#[target_feature(enable = "neon")]
+fn chains(iters: usize, step: impl Fn(float32x4_t) -> float32x4_t) -> f32 {
     let mut acc = [vdupq_n_f32(1.0); CHAINS];
     for (i, v) in acc.iter_mut().enumerate() {
         *v = vdupq_n_f32(1.0 + i as f32);
     }
     for _ in 0..iters {
         for v in acc.iter_mut() {
-            *v = vaddq_f32(vmulq_f32(*v, a), b);
+            *v = step(*v);
         }
     }
     acc.iter().map(|&v| vaddvq_f32(v)).sum()

@@ -25,6 +25,13 @@
 //! [`Path::kernels`] hands out any path the running CPU supports, which is
 //! how [`selftest`] checks every available path against [`naive`].
 //!
+//! Structure: the loops around the inner kernels are written once, in safe
+//! code: `tiles` (the binary entry glue and output loop: tiles of outputs,
+//! the rows left over, the packed special cases' place) and `gemm_tiles`
+//! (the f32 GEMM blocking of the SIMD paths). Each path file holds only its
+//! inner kernels, handed to those loops as closures or trait functions and
+//! compiled with them in the path's own `#[target_feature]` function.
+//!
 //! Lengths: kernels never panic; inputs shorter than the sizes given are a
 //! caller bug caught by `debug_assert!` and otherwise compute over what is
 //! present, so an inconsistency can never read out of bounds. Precisely:
@@ -40,6 +47,10 @@ pub mod naive;
 pub mod scalar;
 pub mod selftest;
 pub mod swar;
+
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+mod gemm_tiles;
+mod tiles;
 
 #[cfg(target_arch = "aarch64")]
 mod aarch64;
@@ -294,26 +305,9 @@ pub fn relu(v: &mut [f32]) {
 }
 
 // ---------------------------------------------------------------------------
-// Argument normalisation shared by every path (the length rules above). The
-// SIMD paths rely on these guarantees for their raw-pointer loads.
-
-/// The binary arguments clamped to what is present: `x` has exactly the
-/// `k <= stride` words used, `w` has at least `out.len() * stride` words,
-/// and `k == 0` whenever `stride == 0`.
-#[inline]
-pub(crate) fn bin_args<'a, 'o>(
-    x: &'a [u32],
-    w: &'a [u32],
-    stride: usize,
-    out: &'o mut [i32],
-) -> (&'a [u32], &'a [u32], &'o mut [i32]) {
-    if stride == 0 {
-        return (&[], &[], out);
-    }
-    let n = out.len().min(w.len() / stride);
-    let k = stride.min(x.len());
-    (&x[..k], &w[..n * stride], &mut out[..n])
-}
+// Argument normalisation shared by every path (the length rules above; the
+// binary one is `tiles::bin_args`). The SIMD paths rely on these guarantees
+// for their raw-pointer loads.
 
 /// A GEMM shape clamped to what is present.
 #[derive(Clone, Copy, Debug)]

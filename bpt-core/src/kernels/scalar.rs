@@ -2,116 +2,69 @@
 //! f32 loops the compiler can vectorise across outputs. Every target can run
 //! these; the x86 POPCNT path is this code compiled with POPCNT.
 
-use super::{bias_rows, bin_args, GemmShape, Kernels, Path};
+use super::tiles::{self, op, BinArgs, BinKernels, DotTiles};
+use super::{bias_rows, GemmShape, Kernels, Path};
 
 /// The portable path.
-pub const KERNELS: Kernels = Kernels {
-    path: Path::Scalar,
-    xor_dots,
-    and_dots,
-    popcount,
-    gemm_f32,
-};
+pub const KERNELS: Kernels = tiles::kernels::<Scalar>(Path::Scalar, gemm_f32);
 
 /// See [`super::xor_dots`].
 pub fn xor_dots(x: &[u32], w: &[u32], stride: usize, nbits: usize, out: &mut [i32]) {
-    xor_dots_impl(x, w, stride, nbits, out)
+    tiles::xor_dots::<Scalar>(x, w, stride, nbits, out)
 }
 
 /// See [`super::and_dots`].
 pub fn and_dots(x: &[u32], w: &[u32], stride: usize, out: &mut [i32]) {
-    and_dots_impl(x, w, stride, out)
+    tiles::and_dots::<Scalar>(x, w, stride, out)
 }
 
 /// See [`super::popcount`].
 pub fn popcount(x: &[u32]) -> u32 {
-    popcount_impl(x)
+    Scalar::popcount(x)
 }
 
-#[inline(always)]
-pub(crate) fn xor_dots_impl(x: &[u32], w: &[u32], stride: usize, nbits: usize, out: &mut [i32]) {
-    let (x, w, out) = bin_args(x, w, stride, out);
-    let nb = nbits as i32;
-    dots::<true>(x, w, stride, out, |pc| {
-        nb.wrapping_sub((pc as i32).wrapping_mul(2))
-    });
-}
+/// The portable binary kernels (also those of the x86 POPCNT path, compiled
+/// there with POPCNT, and of the `swar` path's short rows).
+pub(crate) enum Scalar {}
 
-#[inline(always)]
-pub(crate) fn and_dots_impl(x: &[u32], w: &[u32], stride: usize, out: &mut [i32]) {
-    let (x, w, out) = bin_args(x, w, stride, out);
-    let px = popcount_impl(x) as i32;
-    dots::<false>(x, w, stride, out, |pc| {
-        (pc as i32).wrapping_mul(2).wrapping_sub(px)
-    });
-}
-
-#[inline(always)]
-pub(crate) fn popcount_impl(x: &[u32]) -> u32 {
-    let mut p = x.chunks_exact(2);
-    let mut acc = 0u32;
-    for c in &mut p {
-        acc += pair(c).count_ones();
+impl BinKernels for Scalar {
+    #[inline(always)]
+    fn popcount(x: &[u32]) -> u32 {
+        let mut p = x.chunks_exact(2);
+        let mut acc = 0u32;
+        for c in &mut p {
+            acc += pair(c).count_ones();
+        }
+        for &v in p.remainder() {
+            acc += v.count_ones();
+        }
+        acc
     }
-    for &v in p.remainder() {
-        acc += v.count_ones();
-    }
-    acc
-}
 
-#[inline(always)]
-fn pair(c: &[u32]) -> u64 {
-    u64::from(c[0]) | (u64::from(c[1]) << 32)
-}
-
-#[inline(always)]
-fn op<const XOR: bool>(a: u64, b: u64) -> u64 {
-    if XOR {
-        a ^ b
-    } else {
-        a & b
+    #[inline(always)]
+    fn dots<const XOR: bool>(a: BinArgs<'_, '_>, c: i32) {
+        let (x, stride) = (a.x(), a.stride());
+        tiles::dots::<XOR, 4>(a, c, 0, Tiles::<XOR> { x, stride, c })
     }
 }
 
-/// popcount(op(x, row)) for one row; `row.len() >= x.len()`.
-#[inline(always)]
-fn row_count<const XOR: bool>(x: &[u32], row: &[u32]) -> u32 {
-    let mut pc = 0u32;
-    let mut xp = x.chunks_exact(2);
-    let mut rp = row[..x.len()].chunks_exact(2);
-    for (a, b) in (&mut xp).zip(&mut rp) {
-        pc += op::<XOR>(pair(a), pair(b)).count_ones();
-    }
-    for (&a, &b) in xp.remainder().iter().zip(rp.remainder()) {
-        pc += op::<XOR>(u64::from(a), u64::from(b)).count_ones();
-    }
-    pc
-}
-
-/// `out[o] = finish(popcount(op(x, w_o)))`, rows of `stride` words, 4 rows per
-/// tile so each `x` pair is loaded once per 4 outputs. Arguments as returned
-/// by [`bin_args`].
-#[inline(always)]
-fn dots<const XOR: bool>(
-    x: &[u32],
-    w: &[u32],
+/// 4 rows per tile so each `x` pair is loaded once per 4 outputs.
+struct Tiles<'a, const XOR: bool> {
+    x: &'a [u32],
     stride: usize,
-    out: &mut [i32],
-    finish: impl Fn(u32) -> i32,
-) {
-    let k = x.len();
-    if k == 0 {
-        out.fill(finish(0));
-        return;
-    }
-    let mut tiles = out.chunks_exact_mut(4);
-    let mut rows = w.chunks_exact(4 * stride);
-    for (o4, w4) in (&mut tiles).zip(&mut rows) {
+    c: i32,
+}
+
+impl<const XOR: bool> DotTiles<4> for Tiles<'_, XOR> {
+    #[inline(always)]
+    fn tile(&mut self, w4: &[u32], o4: &mut [i32; 4]) {
+        let (x, stride) = (self.x, self.stride);
+        let k = x.len();
         let (r0, rest) = w4.split_at(stride);
         let (r1, rest) = rest.split_at(stride);
         let (r2, r3) = rest.split_at(stride);
         let (r0, r1, r2, r3) = (&r0[..k], &r1[..k], &r2[..k], &r3[..k]);
-        let mut c = [0u32; 4];
+        let mut n = [0u32; 4];
         let mut xp = x.chunks_exact(2);
         let mut p0 = r0.chunks_exact(2);
         let mut p1 = r1.chunks_exact(2);
@@ -124,10 +77,10 @@ fn dots<const XOR: bool>(
             .zip(&mut p3)
         {
             let a = pair(a);
-            c[0] += op::<XOR>(a, pair(b0)).count_ones();
-            c[1] += op::<XOR>(a, pair(b1)).count_ones();
-            c[2] += op::<XOR>(a, pair(b2)).count_ones();
-            c[3] += op::<XOR>(a, pair(b3)).count_ones();
+            n[0] += op::<XOR, _>(a, pair(b0)).count_ones();
+            n[1] += op::<XOR, _>(a, pair(b1)).count_ones();
+            n[2] += op::<XOR, _>(a, pair(b2)).count_ones();
+            n[3] += op::<XOR, _>(a, pair(b3)).count_ones();
         }
         if let [a] = *xp.remainder() {
             let rem = [
@@ -136,20 +89,41 @@ fn dots<const XOR: bool>(
                 p2.remainder(),
                 p3.remainder(),
             ];
-            for (ci, r) in c.iter_mut().zip(rem) {
+            for (ni, r) in n.iter_mut().zip(rem) {
                 if let [b] = *r {
-                    *ci += op::<XOR>(u64::from(a), u64::from(b)).count_ones();
+                    *ni += op::<XOR, _>(u64::from(a), u64::from(b)).count_ones();
                 }
             }
         }
-        for (o, &ci) in o4.iter_mut().zip(&c) {
-            *o = finish(ci);
+        for (o, &ni) in o4.iter_mut().zip(&n) {
+            *o = tiles::finish1::<XOR>(ni, self.c);
         }
     }
-    let rest = tiles.into_remainder();
-    for (o, row) in rest.iter_mut().zip(rows.remainder().chunks_exact(stride)) {
-        *o = finish(row_count::<XOR>(x, row));
+
+    #[inline(always)]
+    fn row(&mut self, row: &[u32]) -> u32 {
+        row_count::<XOR>(self.x, row)
     }
+}
+
+#[inline(always)]
+fn pair(c: &[u32]) -> u64 {
+    u64::from(c[0]) | (u64::from(c[1]) << 32)
+}
+
+/// popcount(op(x, row)) for one row; `row.len() >= x.len()`.
+#[inline(always)]
+fn row_count<const XOR: bool>(x: &[u32], row: &[u32]) -> u32 {
+    let mut pc = 0u32;
+    let mut xp = x.chunks_exact(2);
+    let mut rp = row[..x.len()].chunks_exact(2);
+    for (a, b) in (&mut xp).zip(&mut rp) {
+        pc += op::<XOR, _>(pair(a), pair(b)).count_ones();
+    }
+    for (&a, &b) in xp.remainder().iter().zip(rp.remainder()) {
+        pc += op::<XOR, _>(u64::from(a), u64::from(b)).count_ones();
+    }
+    pc
 }
 
 /// f32 GEMM, see [`super::gemm`].

@@ -27,16 +27,12 @@
 //! Pure safe Rust: it builds and is tested on every target, and is the
 //! dispatch choice on `cfg(all(target_arch = "arm", target_os = "none"))`.
 
-use super::{bin_args, scalar, Kernels, Path};
+use super::scalar::{self, Scalar};
+use super::tiles::{self, finish1, op, BinArgs, BinKernels};
+use super::{Kernels, Path};
 
 /// The software-popcount path (f32 kernels are the scalar ones).
-pub const KERNELS: Kernels = Kernels {
-    path: Path::Swar,
-    xor_dots,
-    and_dots,
-    popcount,
-    gemm_f32: scalar::gemm_f32,
-};
+pub const KERNELS: Kernels = tiles::kernels::<Swar>(Path::Swar, scalar::gemm_f32);
 
 const M1: u32 = 0x5555_5555;
 const M2: u32 = 0x3333_3333;
@@ -63,15 +59,6 @@ fn fold(b: u32) -> u32 {
     (h & 0xFFFF) + (h >> 16)
 }
 
-#[inline(always)]
-fn op<const XOR: bool>(a: u32, b: u32) -> u32 {
-    if XOR {
-        a ^ b
-    } else {
-        a & b
-    }
-}
-
 /// Bytes of a word pair's counts: two nibble counts (each <= 4) added
 /// (<= 8, no carry), then split into bytes (<= 16).
 #[inline(always)]
@@ -95,7 +82,7 @@ fn row_count<const XOR: bool>(x: &[u32], row: &[u32]) -> u32 {
     let mut xp = x.chunks_exact(2);
     let mut rp = row.chunks_exact(2);
     for (a, w) in (&mut xp).zip(&mut rp) {
-        b += pair_bytes(op::<XOR>(a[0], w[0]), op::<XOR>(a[1], w[1]));
+        b += pair_bytes(op::<XOR, _>(a[0], w[0]), op::<XOR, _>(a[1], w[1]));
         pairs += 1;
         if pairs == PAIRS {
             total += fold(b);
@@ -103,29 +90,48 @@ fn row_count<const XOR: bool>(x: &[u32], row: &[u32]) -> u32 {
         }
     }
     if let ([a], [w]) = (xp.remainder(), rp.remainder()) {
-        b += bytes(nibbles(op::<XOR>(*a, *w)));
+        b += bytes(nibbles(op::<XOR, _>(*a, *w)));
     }
     total + fold(b)
 }
 
-/// `out[o] = finish(popcount(op(x, w_o)))`, two outputs per tile so each
-/// `x` word is loaded once per two rows (more would spill on ARMv7-M's 13
-/// registers). Arguments as returned by [`bin_args`].
-#[inline(always)]
-fn dots<const XOR: bool>(
-    x: &[u32],
-    w: &[u32],
-    stride: usize,
-    out: &mut [i32],
-    finish: impl Fn(u32) -> i32,
-) {
-    let k = x.len();
-    if k == 0 {
-        out.fill(finish(0));
-        return;
+/// The software-popcount binary kernels.
+enum Swar {}
+
+impl BinKernels for Swar {
+    #[inline(always)]
+    fn popcount(x: &[u32]) -> u32 {
+        // `x & x` is `x`: the same tree with the AND form.
+        row_count::<false>(x, x)
     }
-    let mut tiles = out.chunks_exact_mut(2);
-    let mut rows = w.chunks_exact(2 * stride);
+
+    #[inline(always)]
+    fn dots<const XOR: bool>(a: BinArgs<'_, '_>, c: i32) {
+        if a.x().len() < SHORT {
+            return Scalar::dots::<XOR>(a, c);
+        }
+        dots::<XOR>(a, c)
+    }
+}
+
+/// `out[o] = finish1(popcount(op(x, w_o)), c)` for rows of at least
+/// [`SHORT`] words, two outputs per tile so each `x` word is loaded once per
+/// two rows (more would spill on ARMv7-M's 13 registers).
+///
+/// This path keeps its own output loop rather than `tiles::dots`: inside the
+/// shared loop the same tile costs up to 5 % more instructions per word on
+/// ARMv6-M / ARMv7-M (register allocation; measured with
+/// `bpt-core/benches/cortex-m`, see docs/KERNELS.md).
+#[inline(always)]
+fn dots<const XOR: bool>(mut a: BinArgs<'_, '_>, c: i32) {
+    let (x, w, stride) = (a.x(), a.w(), a.stride());
+    let k = x.len();
+    // `stride >= k >= SHORT`; `2 * stride` overflows only without rows.
+    let Some(pair_words) = stride.checked_mul(2).filter(|&n| n > 0) else {
+        return;
+    };
+    let mut tiles = a.out().chunks_exact_mut(2);
+    let mut rows = w.chunks_exact(pair_words);
     for (o2, w2) in (&mut tiles).zip(&mut rows) {
         let (r0, r1) = w2.split_at(stride);
         let (r0, r1) = (&r0[..k], &r1[..k]);
@@ -134,8 +140,8 @@ fn dots<const XOR: bool>(
         let mut p0 = r0.chunks_exact(2);
         let mut p1 = r1.chunks_exact(2);
         for ((a, w0), w1) in (&mut xp).zip(&mut p0).zip(&mut p1) {
-            b0 += pair_bytes(op::<XOR>(a[0], w0[0]), op::<XOR>(a[1], w0[1]));
-            b1 += pair_bytes(op::<XOR>(a[0], w1[0]), op::<XOR>(a[1], w1[1]));
+            b0 += pair_bytes(op::<XOR, _>(a[0], w0[0]), op::<XOR, _>(a[1], w0[1]));
+            b1 += pair_bytes(op::<XOR, _>(a[0], w1[0]), op::<XOR, _>(a[1], w1[1]));
             pairs += 1;
             if pairs == PAIRS {
                 t0 += fold(b0);
@@ -144,47 +150,32 @@ fn dots<const XOR: bool>(
             }
         }
         if let ([a], [w0], [w1]) = (xp.remainder(), p0.remainder(), p1.remainder()) {
-            b0 += bytes(nibbles(op::<XOR>(*a, *w0)));
-            b1 += bytes(nibbles(op::<XOR>(*a, *w1)));
+            b0 += bytes(nibbles(op::<XOR, _>(*a, *w0)));
+            b1 += bytes(nibbles(op::<XOR, _>(*a, *w1)));
         }
-        o2[0] = finish(t0 + fold(b0));
-        o2[1] = finish(t1 + fold(b1));
+        o2[0] = finish1::<XOR>(t0 + fold(b0), c);
+        o2[1] = finish1::<XOR>(t1 + fold(b1), c);
     }
     for (o, row) in tiles
         .into_remainder()
         .iter_mut()
         .zip(rows.remainder().chunks_exact(stride))
     {
-        *o = finish(row_count::<XOR>(x, row));
+        *o = finish1::<XOR>(row_count::<XOR>(x, row), c);
     }
 }
 
 /// See [`super::xor_dots`].
 pub fn xor_dots(x: &[u32], w: &[u32], stride: usize, nbits: usize, out: &mut [i32]) {
-    let (x, w, out) = bin_args(x, w, stride, out);
-    if x.len() < SHORT {
-        return scalar::xor_dots_impl(x, w, stride, nbits, out);
-    }
-    let nb = nbits as i32;
-    dots::<true>(x, w, stride, out, |pc| {
-        nb.wrapping_sub((pc as i32).wrapping_mul(2))
-    });
+    tiles::xor_dots::<Swar>(x, w, stride, nbits, out)
 }
 
 /// See [`super::and_dots`].
 pub fn and_dots(x: &[u32], w: &[u32], stride: usize, out: &mut [i32]) {
-    let (x, w, out) = bin_args(x, w, stride, out);
-    if x.len() < SHORT {
-        return scalar::and_dots_impl(x, w, stride, out);
-    }
-    let px = popcount(x) as i32;
-    dots::<false>(x, w, stride, out, |pc| {
-        (pc as i32).wrapping_mul(2).wrapping_sub(px)
-    });
+    tiles::and_dots::<Swar>(x, w, stride, out)
 }
 
 /// See [`super::popcount`].
 pub fn popcount(x: &[u32]) -> u32 {
-    // `x & x` is `x`: the same tree with the AND form.
-    row_count::<false>(x, x)
+    Swar::popcount(x)
 }

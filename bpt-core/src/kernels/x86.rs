@@ -6,13 +6,18 @@
 //! [`Kernels`] sets of this module are only handed out after that check, so
 //! their safe entry points may call the `#[target_feature]` code.
 //!
-//! Every raw-pointer access is bounded by the normalised lengths of
-//! [`bin_args`] / [`GemmShape`]; the `// SAFETY:` comments say which.
+//! The loops around the inner kernels (output tiles, GEMM blocks,
+//! remainders) are the shared ones of [`tiles`] and [`gemm_tiles`]. Every
+//! raw-pointer access is bounded by the clamped lengths of [`BinArgs`] /
+//! [`Gemm`]; the `// SAFETY:` comments say which.
 #![deny(unsafe_op_in_unsafe_fn)]
 
 use core::arch::x86_64::*;
 
-use super::{bias_at, bias_rows, bin_args, scalar, GemmShape, Kernels, Path};
+use super::gemm_tiles::{self, Gemm, GemmRaw, GemmTiles};
+use super::scalar::{self, Scalar};
+use super::tiles::{self, BinArgs, BinKernels};
+use super::{bias_at, Kernels, Path};
 
 #[cfg(feature = "avx512")]
 mod avx512;
@@ -68,21 +73,9 @@ fn has_avx2() -> bool {
     }
 }
 
-const POPCNT: Kernels = Kernels {
-    path: Path::Popcnt,
-    xor_dots: popcnt_xor_dots,
-    and_dots: popcnt_and_dots,
-    popcount: popcnt_popcount,
-    gemm_f32: scalar::gemm_f32,
-};
+const POPCNT: Kernels = tiles::kernels::<Popcnt>(Path::Popcnt, scalar::gemm_f32);
 
-const AVX2: Kernels = Kernels {
-    path: Path::Avx2,
-    xor_dots: avx2_xor_dots,
-    and_dots: avx2_and_dots,
-    popcount: avx2_popcount,
-    gemm_f32: avx2_gemm_f32,
-};
+const AVX2: Kernels = tiles::kernels::<Avx2>(Path::Avx2, gemm_tiles::gemm_f32::<Avx2>);
 
 /// The POPCNT set, if the CPU has POPCNT.
 pub(super) fn popcnt_kernels() -> Option<Kernels> {
@@ -143,59 +136,49 @@ pub(super) fn best() -> Kernels {
 // ---------------------------------------------------------------------------
 // POPCNT: the portable code, compiled so `count_ones` is one instruction.
 
-#[target_feature(enable = "popcnt")]
-fn popcnt_xor_dots_tf(x: &[u32], w: &[u32], stride: usize, nbits: usize, out: &mut [i32]) {
-    scalar::xor_dots_impl(x, w, stride, nbits, out)
+/// The POPCNT kernels: reachable only through `POPCNT`, handed out after
+/// `has_popcnt()`.
+enum Popcnt {}
+
+impl BinKernels for Popcnt {
+    fn popcount(x: &[u32]) -> u32 {
+        // SAFETY: reachable only through `POPCNT`, handed out after `has_popcnt()`.
+        unsafe { popcnt_popcount(x) }
+    }
+
+    fn dots<const XOR: bool>(a: BinArgs<'_, '_>, c: i32) {
+        // SAFETY: as in `popcount`.
+        unsafe { popcnt_dots::<XOR>(a, c) }
+    }
 }
 
 #[target_feature(enable = "popcnt")]
-fn popcnt_and_dots_tf(x: &[u32], w: &[u32], stride: usize, out: &mut [i32]) {
-    scalar::and_dots_impl(x, w, stride, out)
-}
-
-#[target_feature(enable = "popcnt")]
-fn popcnt_popcount_tf(x: &[u32]) -> u32 {
-    scalar::popcount_impl(x)
-}
-
-fn popcnt_xor_dots(x: &[u32], w: &[u32], stride: usize, nbits: usize, out: &mut [i32]) {
-    // SAFETY: reachable only through `POPCNT`, handed out after `has_popcnt()`.
-    unsafe { popcnt_xor_dots_tf(x, w, stride, nbits, out) }
-}
-
-fn popcnt_and_dots(x: &[u32], w: &[u32], stride: usize, out: &mut [i32]) {
-    // SAFETY: reachable only through `POPCNT`, handed out after `has_popcnt()`.
-    unsafe { popcnt_and_dots_tf(x, w, stride, out) }
-}
-
 fn popcnt_popcount(x: &[u32]) -> u32 {
-    // SAFETY: reachable only through `POPCNT`, handed out after `has_popcnt()`.
-    unsafe { popcnt_popcount_tf(x) }
+    Scalar::popcount(x)
+}
+
+#[target_feature(enable = "popcnt")]
+fn popcnt_dots<const XOR: bool>(a: BinArgs<'_, '_>, c: i32) {
+    Scalar::dots::<XOR>(a, c)
 }
 
 // ---------------------------------------------------------------------------
 // AVX2 binary kernels
 
-fn avx2_xor_dots(x: &[u32], w: &[u32], stride: usize, nbits: usize, out: &mut [i32]) {
-    let (x, w, out) = bin_args(x, w, stride, out);
-    // SAFETY: reachable only through `AVX2`, handed out after `has_avx2()`;
-    // the lengths are those of `bin_args` (x.len() <= stride, w holds
-    // out.len() rows of `stride` words).
-    unsafe { dots::<true>(x, w, stride, nbits as i32, out) }
-}
+/// The AVX2 kernels (binary and f32): reachable only through `AVX2` (and the
+/// f32 GEMM through `AVX512`), handed out after `has_avx2()`.
+enum Avx2 {}
 
-fn avx2_and_dots(x: &[u32], w: &[u32], stride: usize, out: &mut [i32]) {
-    let (x, w, out) = bin_args(x, w, stride, out);
-    // SAFETY: as in `avx2_xor_dots`.
-    unsafe {
-        let px = popcount_avx2(x) as i32;
-        dots::<false>(x, w, stride, px, out)
+impl BinKernels for Avx2 {
+    fn popcount(x: &[u32]) -> u32 {
+        // SAFETY: reachable only through `AVX2`, handed out after `has_avx2()`.
+        unsafe { popcount_avx2(x) }
     }
-}
 
-fn avx2_popcount(x: &[u32]) -> u32 {
-    // SAFETY: reachable only through `AVX2`, handed out after `has_avx2()`.
-    unsafe { popcount_avx2(x) }
+    fn dots<const XOR: bool>(a: BinArgs<'_, '_>, c: i32) {
+        // SAFETY: as in `popcount`.
+        unsafe { dots::<XOR>(a, c) }
+    }
 }
 
 /// Full vectors per byte-counter chunk: 31 * 8 <= 255.
@@ -274,16 +257,6 @@ fn hsum64(q: __m256i) -> u32 {
     (_mm_cvtsi128_si64(s) as u64).wrapping_add(_mm_extract_epi64::<1>(s) as u64) as u32
 }
 
-#[inline(always)]
-fn finish1<const XOR: bool>(pc: u32, c: i32) -> i32 {
-    let two = (pc as i32).wrapping_mul(2);
-    if XOR {
-        c.wrapping_sub(two)
-    } else {
-        two.wrapping_sub(c)
-    }
-}
-
 #[inline]
 #[target_feature(enable = "avx2")]
 fn finish4<const XOR: bool>(v: __m128i, c: i32) -> __m128i {
@@ -307,109 +280,108 @@ fn finish8<const XOR: bool>(v: __m256i, c: i32) -> __m256i {
 }
 
 /// `out[o] = finish(popcount(op(x, w_o)))`; `c` is `nbits` (XOR) or
-/// `popcount(x)` (AND).
-///
-/// # Safety
-/// AVX2 is available; `x.len() <= stride`, `w.len() >= out.len() * stride`
-/// (as returned by [`bin_args`]).
+/// `popcount(x)` (AND). Rows of 1, 2, 4 and 8 words go to the packed
+/// kernels, the rest (and their last outputs) 4 outputs per tile, each row
+/// in full vectors (byte counters, `vpsadbw` every [`CHUNK_VECS`]) and a
+/// masked tail vector.
 #[target_feature(enable = "avx2")]
-unsafe fn dots<const XOR: bool>(x: &[u32], w: &[u32], stride: usize, c: i32, out: &mut [i32]) {
+fn dots<const XOR: bool>(mut a: BinArgs<'_, '_>, c: i32) {
+    let (x, stride) = (a.x(), a.stride());
     let k = x.len();
-    let n = out.len();
-    if k == 0 {
-        out.fill(finish1::<XOR>(0, c));
-        return;
-    }
-    let mut o = 0;
+    let mut done = 0;
     if k == stride {
-        // SAFETY: forwarded contract, with k == stride.
-        o = unsafe {
+        // SAFETY: `x` has k == stride words and `w` `out.len()` rows of them
+        // (`BinArgs`).
+        done = unsafe {
             match k {
-                1 => packed1::<XOR>(x, w, c, out),
-                2 => packed2::<XOR>(x, w, c, out),
-                4 => packed4::<XOR>(x, w, c, out),
+                1 => packed1::<XOR>(x, a.w(), c, a.out()),
+                2 => packed2::<XOR>(x, a.w(), c, a.out()),
+                4 => packed4::<XOR>(x, a.w(), c, a.out()),
                 _ => 0,
             }
         };
     }
     if k == 8 {
-        // SAFETY: forwarded contract, with k == 8.
-        o = unsafe { one_vector::<XOR>(x, w, stride, c, out) };
+        // SAFETY: `x` has k == 8 <= stride words, `w` `out.len()` rows of
+        // `stride` (`BinArgs`).
+        done = unsafe { one_vector::<XOR>(x, a.w(), stride, c, a.out()) };
     }
     let full = k / 8 * 8;
     let mask = tail_mask(k - full);
     let zero = _mm256_setzero_si256();
     let xp = x.as_ptr();
-    let op = out.as_mut_ptr();
-    while o + 4 <= n {
-        // SAFETY: rows o .. o + 4 start inside `w` ((o + 3) * stride <
-        // n * stride <= w.len()).
-        let r = unsafe {
-            let r0 = w.as_ptr().add(o * stride);
-            [r0, r0.add(stride), r0.add(2 * stride), r0.add(3 * stride)]
-        };
-        let mut q = [zero; 4];
-        let mut j = 0;
-        while j < full {
-            let end = full.min(j + 8 * CHUNK_VECS);
-            let mut b = [zero; 4];
-            while j < end {
-                // SAFETY: j + 8 <= full <= k <= stride: inside `x` and every row.
-                unsafe {
-                    let xv = ld(xp.add(j));
-                    for (bi, ri) in b.iter_mut().zip(r) {
-                        *bi = _mm256_add_epi8(*bi, pc_bytes(opv::<XOR>(xv, ld(ri.add(j)))));
+    tiles::dots::<XOR, 4>(
+        a,
+        c,
+        done,
+        (
+            |w4: &[u32], o4: &mut [i32; 4]| {
+                // SAFETY: `w4` holds 4 rows of `stride` words (`tiles::dots`).
+                let r = unsafe {
+                    let r0 = w4.as_ptr();
+                    [r0, r0.add(stride), r0.add(2 * stride), r0.add(3 * stride)]
+                };
+                let mut q = [zero; 4];
+                let mut j = 0;
+                while j < full {
+                    let end = full.min(j + 8 * CHUNK_VECS);
+                    let mut b = [zero; 4];
+                    while j < end {
+                        // SAFETY: j + 8 <= full <= k <= stride: inside `x` and every row.
+                        unsafe {
+                            let xv = ld(xp.add(j));
+                            for (bi, ri) in b.iter_mut().zip(r) {
+                                *bi = _mm256_add_epi8(*bi, pc_bytes(opv::<XOR>(xv, ld(ri.add(j)))));
+                            }
+                        }
+                        j += 8;
+                    }
+                    for (qi, bi) in q.iter_mut().zip(b) {
+                        *qi = _mm256_add_epi64(*qi, _mm256_sad_epu8(bi, zero));
                     }
                 }
-                j += 8;
-            }
-            for (qi, bi) in q.iter_mut().zip(b) {
-                *qi = _mm256_add_epi64(*qi, _mm256_sad_epu8(bi, zero));
-            }
-        }
-        if j < k {
-            // SAFETY: the mask enables words j .. k only, inside `x` and the rows.
-            unsafe {
-                let xv = ld_mask(xp.add(j), mask);
-                for (qi, ri) in q.iter_mut().zip(r) {
-                    let v = opv::<XOR>(xv, ld_mask(ri.add(j), mask));
-                    *qi = _mm256_add_epi64(*qi, pc_qwords(v));
+                if j < k {
+                    // SAFETY: the mask enables words j .. k only, inside `x` and the rows.
+                    unsafe {
+                        let xv = ld_mask(xp.add(j), mask);
+                        for (qi, ri) in q.iter_mut().zip(r) {
+                            let v = opv::<XOR>(xv, ld_mask(ri.add(j), mask));
+                            *qi = _mm256_add_epi64(*qi, pc_qwords(v));
+                        }
+                    }
                 }
-            }
-        }
-        let v = finish4::<XOR>(merge4(q), c);
-        // SAFETY: o + 4 <= n = out.len().
-        unsafe { _mm_storeu_si128(op.add(o).cast(), v) };
-        o += 4;
-    }
-    while o < n {
-        // SAFETY: row o starts inside `w` (o * stride < n * stride <= w.len()).
-        let ri = unsafe { w.as_ptr().add(o * stride) };
-        let mut q = zero;
-        let mut j = 0;
-        while j < full {
-            let end = full.min(j + 8 * CHUNK_VECS);
-            let mut b = zero;
-            while j < end {
-                // SAFETY: j + 8 <= full <= k <= stride.
-                unsafe {
-                    let v = opv::<XOR>(ld(xp.add(j)), ld(ri.add(j)));
-                    b = _mm256_add_epi8(b, pc_bytes(v));
+                let v = finish4::<XOR>(merge4(q), c);
+                // SAFETY: `o4` has 4 outputs.
+                unsafe { _mm_storeu_si128(o4.as_mut_ptr().cast(), v) };
+            },
+            |row: &[u32]| {
+                let ri = row.as_ptr();
+                let mut q = zero;
+                let mut j = 0;
+                while j < full {
+                    let end = full.min(j + 8 * CHUNK_VECS);
+                    let mut b = zero;
+                    while j < end {
+                        // SAFETY: j + 8 <= full <= k <= stride = row.len().
+                        unsafe {
+                            let v = opv::<XOR>(ld(xp.add(j)), ld(ri.add(j)));
+                            b = _mm256_add_epi8(b, pc_bytes(v));
+                        }
+                        j += 8;
+                    }
+                    q = _mm256_add_epi64(q, _mm256_sad_epu8(b, zero));
                 }
-                j += 8;
-            }
-            q = _mm256_add_epi64(q, _mm256_sad_epu8(b, zero));
-        }
-        if j < k {
-            // SAFETY: the mask enables words j .. k only.
-            unsafe {
-                let v = opv::<XOR>(ld_mask(xp.add(j), mask), ld_mask(ri.add(j), mask));
-                q = _mm256_add_epi64(q, pc_qwords(v));
-            }
-        }
-        out[o] = finish1::<XOR>(hsum64(q), c);
-        o += 1;
-    }
+                if j < k {
+                    // SAFETY: the mask enables words j .. k only.
+                    unsafe {
+                        let v = opv::<XOR>(ld_mask(xp.add(j), mask), ld_mask(ri.add(j), mask));
+                        q = _mm256_add_epi64(q, pc_qwords(v));
+                    }
+                }
+                hsum64(q)
+            },
+        ),
+    )
 }
 
 /// `vpsadbw(lut_pos[lo], lut_neg[hi])` = per-qword `popcount(v)`: the
@@ -606,46 +578,38 @@ unsafe fn popcount_avx2(x: &[u32]) -> u32 {
 // ---------------------------------------------------------------------------
 // AVX2 f32 GEMM: lanes across outputs, mul then add (no FMA), ascending i.
 
-fn avx2_gemm_f32(
-    x: &[f32],
-    rows: usize,
-    c_in: usize,
-    w: &[f32],
-    c_out: usize,
-    bias: Option<&[f32]>,
-    out: &mut [f32],
-) {
-    let Some(s) = GemmShape::new(x.len(), rows, c_in, w.len(), c_out, out.len()) else {
-        return;
-    };
-    bias_rows(out, s.rows_x, s.rows_out, c_out, bias);
-    let g = Gemm {
-        x: x.as_ptr(),
-        xs: c_in,
-        rows: s.rows_x,
-        k: s.k,
-        w: w.as_ptr(),
-        n: c_out,
-        bias,
-        out: out.as_mut_ptr(),
-    };
-    // SAFETY: reachable only through `AVX2`, handed out after `has_avx2()`.
-    // `GemmShape` guarantees x.len() >= rows_x * c_in, w.len() >= k * c_out,
-    // out.len() >= rows_x * c_out, which is the contract of `Gemm`.
-    unsafe { gemm_avx2(&g) }
+impl GemmTiles for Avx2 {
+    const LANES: usize = 8;
+
+    #[inline(always)]
+    fn tile<const R: usize, const V: usize>(g: &mut Gemm<'_>, r0: usize, o0: usize) {
+        if g.holds(r0, R, o0, 8 * V) {
+            // SAFETY: reachable only through `AVX2` / `AVX512`, handed out
+            // after `has_avx2()`; the tile lies inside `g` (just checked).
+            unsafe { tile::<R, V>(&g.raw(), r0, o0) }
+        }
+    }
+
+    #[inline(always)]
+    fn tail<const R: usize>(g: &mut Gemm<'_>, r0: usize, o0: usize) {
+        let t = g.n().wrapping_sub(o0);
+        if t < 8 && g.holds(r0, R, o0, t) {
+            // SAFETY: as in `tile`, with t < 8 columns.
+            unsafe { tile_tail::<R>(&g.raw(), r0, o0, t) }
+        }
+    }
+
+    fn run(g: &mut Gemm<'_>) {
+        // SAFETY: as in `tile`.
+        unsafe { gemm_avx2(g) }
+    }
 }
 
-/// A GEMM with its lengths checked: `x` holds `rows` rows of `xs >= k`
-/// floats, `w` holds `k` rows of `n` floats, `out` `rows` rows of `n`.
-struct Gemm<'b> {
-    x: *const f32,
-    xs: usize,
-    rows: usize,
-    k: usize,
-    w: *const f32,
-    n: usize,
-    bias: Option<&'b [f32]>,
-    out: *mut f32,
+/// Register-blocked 4 x 16 (8 ymm accumulators), 1 x 64 for single rows,
+/// masked tail columns.
+#[target_feature(enable = "avx2")]
+fn gemm_avx2(g: &mut Gemm<'_>) {
+    gemm_tiles::gemm::<Avx2, 2>(g)
 }
 
 /// Bias lanes `o .. o + 8` (0 where absent).
@@ -672,7 +636,7 @@ fn bias8(bias: Option<&[f32]>, o: usize) -> __m256 {
 /// AVX2; `g` as documented; `r0 + R <= g.rows`, `o0 + 8 V <= g.n`.
 #[inline]
 #[target_feature(enable = "avx2")]
-unsafe fn tile<const R: usize, const V: usize>(g: &Gemm<'_>, r0: usize, o0: usize) {
+unsafe fn tile<const R: usize, const V: usize>(g: &GemmRaw<'_>, r0: usize, o0: usize) {
     let mut acc = [[_mm256_setzero_ps(); V]; R];
     for v in 0..V {
         let b = bias8(g.bias, o0 + 8 * v);
@@ -712,7 +676,7 @@ unsafe fn tile<const R: usize, const V: usize>(g: &Gemm<'_>, r0: usize, o0: usiz
 /// AVX2; `g` as documented; `r0 + R <= g.rows`, `o0 + t == g.n`, `t < 8`.
 #[inline]
 #[target_feature(enable = "avx2")]
-unsafe fn tile_tail<const R: usize>(g: &Gemm<'_>, r0: usize, o0: usize, t: usize) {
+unsafe fn tile_tail<const R: usize>(g: &GemmRaw<'_>, r0: usize, o0: usize, t: usize) {
     let m = tail_mask(t);
     let b = bias8(g.bias, o0);
     let mut acc = [b; R];
@@ -729,66 +693,6 @@ unsafe fn tile_tail<const R: usize>(g: &Gemm<'_>, r0: usize, o0: usize, t: usize
         }
         for (r, &a) in acc.iter().enumerate() {
             _mm256_maskstore_ps(g.out.add((r0 + r) * g.n + o0), m, a);
-        }
-    }
-}
-
-/// All row blocks of one column panel of `8V` columns at `o0`.
-///
-/// # Safety
-/// As [`tile`] without the row condition.
-#[inline]
-#[target_feature(enable = "avx2")]
-unsafe fn panel<const V: usize>(g: &Gemm<'_>, o0: usize) {
-    let mut r = 0;
-    // SAFETY: every call has r + R <= g.rows.
-    unsafe {
-        while r + 4 <= g.rows {
-            tile::<4, V>(g, r, o0);
-            r += 4;
-        }
-        match g.rows - r {
-            3 => tile::<3, V>(g, r, o0),
-            2 => tile::<2, V>(g, r, o0),
-            1 => tile::<1, V>(g, r, o0),
-            _ => {}
-        }
-    }
-}
-
-/// # Safety
-/// AVX2; `g` as documented.
-#[target_feature(enable = "avx2")]
-unsafe fn gemm_avx2(g: &Gemm<'_>) {
-    let n = g.n;
-    let mut o = 0;
-    // SAFETY: each panel / tile stays within columns 0 .. n and rows 0 .. rows.
-    unsafe {
-        if g.rows == 1 {
-            while o + 64 <= n {
-                tile::<1, 8>(g, 0, o);
-                o += 64;
-            }
-        }
-        while o + 16 <= n {
-            panel::<2>(g, o);
-            o += 16;
-        }
-        if o + 8 <= n {
-            panel::<1>(g, o);
-            o += 8;
-        }
-        if o < n {
-            let t = n - o;
-            let mut r = 0;
-            while r + 4 <= g.rows {
-                tile_tail::<4>(g, r, o, t);
-                r += 4;
-            }
-            while r < g.rows {
-                tile_tail::<1>(g, r, o, t);
-                r += 1;
-            }
         }
     }
 }
@@ -814,31 +718,28 @@ const CHAINS: usize = 12;
 
 #[target_feature(enable = "avx2,fma")]
 fn fma_loop(iters: usize) -> f32 {
-    let a = _mm256_set1_ps(0.999_999_9);
-    let b = _mm256_set1_ps(1.0e-7);
-    let mut acc = [_mm256_set1_ps(1.0); CHAINS];
-    for (i, v) in acc.iter_mut().enumerate() {
-        *v = _mm256_set1_ps(1.0 + i as f32);
-    }
-    for _ in 0..iters {
-        for v in acc.iter_mut() {
-            *v = _mm256_fmadd_ps(*v, a, b);
-        }
-    }
-    hsum_ps(acc)
+    let (a, b) = (_mm256_set1_ps(0.999_999_9), _mm256_set1_ps(1.0e-7));
+    chains(iters, |v| _mm256_fmadd_ps(v, a, b))
 }
 
 #[target_feature(enable = "avx2")]
 fn mul_add_loop(iters: usize) -> f32 {
-    let a = _mm256_set1_ps(0.999_999_9);
-    let b = _mm256_set1_ps(1.0e-7);
+    let (a, b) = (_mm256_set1_ps(0.999_999_9), _mm256_set1_ps(1.0e-7));
+    chains(iters, |v| _mm256_add_ps(_mm256_mul_ps(v, a), b))
+}
+
+/// [`CHAINS`] independent accumulators, `step` applied `iters` times to
+/// each; their sum.
+#[inline]
+#[target_feature(enable = "avx2")]
+fn chains(iters: usize, step: impl Fn(__m256) -> __m256) -> f32 {
     let mut acc = [_mm256_set1_ps(1.0); CHAINS];
     for (i, v) in acc.iter_mut().enumerate() {
         *v = _mm256_set1_ps(1.0 + i as f32);
     }
     for _ in 0..iters {
         for v in acc.iter_mut() {
-            *v = _mm256_add_ps(_mm256_mul_ps(*v, a), b);
+            *v = step(*v);
         }
     }
     hsum_ps(acc)

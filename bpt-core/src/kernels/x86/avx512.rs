@@ -12,7 +12,8 @@
 
 use core::arch::x86_64::*;
 
-use super::{bin_args, finish1, finish8, Kernels, Path};
+use super::super::tiles::{self, BinArgs, BinKernels};
+use super::{finish8, Kernels, Path, AVX2};
 
 /// AVX-512F, VPOPCNTDQ and AVX2 (run time with `std`, else compile time).
 pub(super) fn has_avx512() -> bool {
@@ -33,33 +34,22 @@ pub(super) fn has_avx512() -> bool {
 }
 
 /// The set; handed out by the parent only after [`has_avx512`].
-pub(super) const AVX512: Kernels = Kernels {
-    path: Path::Avx512,
-    xor_dots: avx512_xor_dots,
-    and_dots: avx512_and_dots,
-    popcount: avx512_popcount,
-    gemm_f32: super::avx2_gemm_f32,
-};
+pub(super) const AVX512: Kernels = tiles::kernels::<Avx512>(Path::Avx512, AVX2.gemm_f32);
 
-fn avx512_xor_dots(x: &[u32], w: &[u32], stride: usize, nbits: usize, out: &mut [i32]) {
-    let (x, w, out) = bin_args(x, w, stride, out);
-    // SAFETY: reachable only through `AVX512`, handed out after
-    // `has_avx512()`; the lengths are those of `bin_args`.
-    unsafe { dots512::<true>(x, w, stride, nbits as i32, out) }
-}
+/// The AVX-512 binary kernels: reachable only through `AVX512`, handed out
+/// after `has_avx512()`.
+enum Avx512 {}
 
-fn avx512_and_dots(x: &[u32], w: &[u32], stride: usize, out: &mut [i32]) {
-    let (x, w, out) = bin_args(x, w, stride, out);
-    // SAFETY: as in `avx512_xor_dots`.
-    unsafe {
-        let px = popcount512(x) as i32;
-        dots512::<false>(x, w, stride, px, out)
+impl BinKernels for Avx512 {
+    fn popcount(x: &[u32]) -> u32 {
+        // SAFETY: reachable only through `AVX512`, handed out after `has_avx512()`.
+        unsafe { popcount512(x) }
     }
-}
 
-fn avx512_popcount(x: &[u32]) -> u32 {
-    // SAFETY: reachable only through `AVX512`, handed out after `has_avx512()`.
-    unsafe { popcount512(x) }
+    fn dots<const XOR: bool>(a: BinArgs<'_, '_>, c: i32) {
+        // SAFETY: as in `popcount`.
+        unsafe { dots512::<XOR>(a, c) }
+    }
 }
 
 #[inline]
@@ -128,74 +118,76 @@ fn merge8z(q: [__m512i; 8]) -> __m256i {
     _mm512_cvtepi64_epi32(hadd_lanes(abcd, efgh))
 }
 
-/// # Safety
-/// AVX-512F + VPOPCNTDQ + AVX2; `x.len() <= stride`,
-/// `w.len() >= out.len() * stride` (as returned by [`bin_args`]).
+/// `out[o] = finish(popcount(op(x, w_o)))`: rows of 2 and 8 words go to
+/// [`packed512`], the rest (and their last outputs) 8 outputs per tile, in
+/// full zmm and a masked tail.
 #[target_feature(enable = "avx512f,avx512vpopcntdq,avx2")]
-unsafe fn dots512<const XOR: bool>(x: &[u32], w: &[u32], stride: usize, c: i32, out: &mut [i32]) {
+fn dots512<const XOR: bool>(mut a: BinArgs<'_, '_>, c: i32) {
+    let (x, stride) = (a.x(), a.stride());
     let k = x.len();
-    let n = out.len();
-    if k == 0 {
-        out.fill(finish1::<XOR>(0, c));
-        return;
-    }
-    let mut o = 0;
+    let mut done = 0;
     if k == stride && (k == 2 || k == 8) {
-        // SAFETY: forwarded contract, with k == stride.
-        o = unsafe { packed512::<XOR>(x, w, k, c, out) };
+        // SAFETY: `x` has k == stride words and `w` `out.len()` rows of them
+        // (`BinArgs`).
+        done = unsafe { packed512::<XOR>(x, a.w(), k, c, a.out()) };
     }
     let full = k / 16 * 16;
     let mask: __mmask16 = ((1u32 << (k - full)) - 1) as u16;
     let xp = x.as_ptr();
     let zero = _mm512_setzero_si512();
-    while o + 8 <= n {
-        // SAFETY: rows o .. o + 8 start inside `w` ((o + 7) * stride <
-        // n * stride <= w.len()); words j .. j + 16 <= full <= k of each are
-        // read, and the masked tail enables words full .. k only.
-        unsafe {
-            let r0 = w.as_ptr().add(o * stride);
-            let mut q = [zero; 8];
-            let mut j = 0;
-            while j < full {
-                let xv = ldz(xp.add(j));
-                for (i, qi) in q.iter_mut().enumerate() {
-                    let v = opz::<XOR>(xv, ldz(r0.add(i * stride + j)));
-                    *qi = _mm512_add_epi64(*qi, _mm512_popcnt_epi64(v));
+    tiles::dots::<XOR, 8>(
+        a,
+        c,
+        done,
+        (
+            |w8: &[u32], o8: &mut [i32; 8]| {
+                // SAFETY: `w8` holds 8 rows of `stride` words (`tiles::dots`);
+                // words j .. j + 16 <= full <= k <= stride of each are read, and
+                // the masked tail enables words full .. k only; `o8` has 8
+                // outputs.
+                unsafe {
+                    let r0 = w8.as_ptr();
+                    let mut q = [zero; 8];
+                    let mut j = 0;
+                    while j < full {
+                        let xv = ldz(xp.add(j));
+                        for (i, qi) in q.iter_mut().enumerate() {
+                            let v = opz::<XOR>(xv, ldz(r0.add(i * stride + j)));
+                            *qi = _mm512_add_epi64(*qi, _mm512_popcnt_epi64(v));
+                        }
+                        j += 16;
+                    }
+                    if j < k {
+                        let xv = ldz_mask(xp.add(j), mask);
+                        for (i, qi) in q.iter_mut().enumerate() {
+                            let v = opz::<XOR>(xv, ldz_mask(r0.add(i * stride + j), mask));
+                            *qi = _mm512_add_epi64(*qi, _mm512_popcnt_epi64(v));
+                        }
+                    }
+                    let v = finish8::<XOR>(merge8z(q), c);
+                    _mm256_storeu_si256(o8.as_mut_ptr().cast(), v);
                 }
-                j += 16;
-            }
-            if j < k {
-                let xv = ldz_mask(xp.add(j), mask);
-                for (i, qi) in q.iter_mut().enumerate() {
-                    let v = opz::<XOR>(xv, ldz_mask(r0.add(i * stride + j), mask));
-                    *qi = _mm512_add_epi64(*qi, _mm512_popcnt_epi64(v));
+            },
+            |row: &[u32]| {
+                // SAFETY: as above for the single row (`stride` words).
+                unsafe {
+                    let r = row.as_ptr();
+                    let mut q = zero;
+                    let mut j = 0;
+                    while j < full {
+                        let v = opz::<XOR>(ldz(xp.add(j)), ldz(r.add(j)));
+                        q = _mm512_add_epi64(q, _mm512_popcnt_epi64(v));
+                        j += 16;
+                    }
+                    if j < k {
+                        let v = opz::<XOR>(ldz_mask(xp.add(j), mask), ldz_mask(r.add(j), mask));
+                        q = _mm512_add_epi64(q, _mm512_popcnt_epi64(v));
+                    }
+                    _mm512_reduce_add_epi64(q) as u32
                 }
-            }
-            let v = finish8::<XOR>(merge8z(q), c);
-            _mm256_storeu_si256(out.as_mut_ptr().add(o).cast(), v);
-        }
-        o += 8;
-    }
-    while o < n {
-        // SAFETY: as above for the single row o.
-        let pc = unsafe {
-            let r = w.as_ptr().add(o * stride);
-            let mut q = zero;
-            let mut j = 0;
-            while j < full {
-                let v = opz::<XOR>(ldz(xp.add(j)), ldz(r.add(j)));
-                q = _mm512_add_epi64(q, _mm512_popcnt_epi64(v));
-                j += 16;
-            }
-            if j < k {
-                let v = opz::<XOR>(ldz_mask(xp.add(j), mask), ldz_mask(r.add(j), mask));
-                q = _mm512_add_epi64(q, _mm512_popcnt_epi64(v));
-            }
-            _mm512_reduce_add_epi64(q) as u32
-        };
-        out[o] = finish1::<XOR>(pc, c);
-        o += 1;
-    }
+            },
+        ),
+    )
 }
 
 /// Rows of exactly `k` = 2 or 8 words stored back to back: 8 or 2 outputs
