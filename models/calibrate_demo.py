@@ -10,13 +10,15 @@ script replays that rule on the training split: for every ordered pair of
 training runs (i, j), every submap of run i queries the training submaps of
 run j twice:
 
-* against all of them: accepted and the nearest within --gt-radius (10 m, the
-  demo's) is a true closure, accepted and farther is a false one;
-* against those farther than --novel-radius (25 m) from it, a place the
-  database has not seen: any acceptance is a false closure.
+* against all of them: accepted and the nearest within --gt-radius (25 m, the
+  demo's default and the PointNetVLAD positive radius) is a true closure,
+  accepted and farther is a false one;
+* against those farther than --novel-radius (50 m, the training negative
+  radius; submaps are 40 m wide) from it, a place the database has not seen:
+  any acceptance is a false closure.
 
 It prints precision and recall for a range of ratios and the largest ratio
-whose precision is at least --precision (default 0.95). Descriptors are the
+whose precision is at least --precision (default 0.90). Descriptors are the
 PyTorch eval-mode outputs, which equal the runtime's to ~1e-6 (test_parity.py).
 """
 
@@ -85,9 +87,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--weights", required=True, help="safetensors written by export.py")
     ap.add_argument("--data", required=True, help="benchmark folder (models/benchmark.py --out)")
-    ap.add_argument("--gt-radius", type=float, default=10.0)
-    ap.add_argument("--novel-radius", type=float, default=25.0)
-    ap.add_argument("--precision", type=float, default=0.95)
+    ap.add_argument("--gt-radius", type=float, default=25.0)
+    ap.add_argument("--novel-radius", type=float, default=50.0)
+    ap.add_argument("--precision", type=float, default=0.90)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)

@@ -14,7 +14,8 @@
 //!
 //! **Ground truth** comes from the poses: frame `i` *revisits* a place when
 //! some frame `j` that is eligible for the query (in the database and older
-//! than the exclusion window) lies within `--gt-radius` metres (10 m). A
+//! than the exclusion window) lies within `--gt-radius` metres (25 m, the positive radius of the PointNetVLAD
+//! protocol that `eval` uses). A
 //! detected closure `i -> j` is *true* when frame `j` lies within
 //! `--gt-radius` of frame `i`. Recall = true closures / revisiting frames;
 //! precision = true closures / detected closures.
@@ -24,8 +25,9 @@
 //! uses only what the device has at query time: the nearest distance `d1`
 //! is accepted when `d1 <= ratio * median(d)`, `median(d)` the median
 //! distance from the query to every eligible stored descriptor (`--ratio`,
-//! default 0.5: the match must be at least twice as close as a typical
-//! stored place). `--threshold T` sets an absolute L2 distance instead.
+//! default 0.45: the largest ratio whose precision is at least 90 % on the
+//! benchmark's training split for the shipped model,
+//! `models/calibrate_demo.py`; models/MODEL_CARD.md). `--threshold T` sets an absolute L2 distance instead.
 //! The demo also prints the precision/recall trade-off over all thresholds
 //! of the chosen kind, so another operating point can be picked knowingly.
 //!
@@ -64,13 +66,13 @@ pub struct DemoArgs {
     pub exclude: usize,
     /// Relative threshold: accept the nearest match when its distance is at
     /// most RATIO x the median distance to the eligible stored descriptors.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.45)]
     pub ratio: f32,
     /// Absolute threshold on the L2 descriptor distance (overrides --ratio).
     #[arg(long)]
     pub threshold: Option<f32>,
     /// Ground truth: a revisit / a true closure is within this many metres.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 25.0)]
     pub gt_radius: f64,
     /// Print one JSON object (the summary and every closure) instead of text.
     #[arg(long)]
