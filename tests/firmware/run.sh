@@ -82,7 +82,7 @@ step() { echo "--- $* ($(($(date +%s) - t_start)) s)" >&2; }
 
 step "host converter"
 (cd "$ROOT" && cargo build --release -q -p bpt-convert) || die "building bpt-convert failed"
-CONVERT=$ROOT/target/release/bpt-convert
+CONVERT=${CARGO_TARGET_DIR:-$ROOT/target}/release/bpt-convert
 
 step "blobs and host descriptors in $GEN"
 mkdir -p "$GEN"
