@@ -542,3 +542,22 @@ def load_model(sd, binary, **geo):
     if missing:
         raise ValueError(f"missing tensors: {missing}")
     return m.eval()
+
+
+def load_exported(path, binary=None):
+    """A BPT in eval mode from a safetensors file written by export.py: the
+    geometry options come from its ``bpt_config`` metadata; ``binary``
+    defaults to the ``trained_binary`` metadata."""
+    import json
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+    with safe_open(path, "pt") as fh:
+        meta = fh.metadata() or {}
+    cfg = json.loads(meta["bpt_config"]) if "bpt_config" in meta else {}
+    geo = {k: cfg[k] for k in ("s1_points", "s1_k", "s2_points", "s2_k", "fuse_slope",
+                               "act_threshold") if k in cfg}
+    if binary is None:
+        binary = meta.get("trained_binary", "True") == "True"
+    sd = {k: v.float() for k, v in load_file(path).items()}
+    return load_model(sd, binary, **geo)
+

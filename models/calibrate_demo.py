@@ -31,24 +31,18 @@ import sys
 
 import numpy as np
 import torch
-from safetensors import safe_open
-from safetensors.torch import load_file
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from bpt_torch import geometry, load_model  # noqa: E402
+from bpt_torch import geometry, load_exported  # noqa: E402
 from pnv_dataset import PNVDataset  # noqa: E402
 
 
 def descriptors(weights, data, threads):
     torch.set_num_threads(threads)
-    with safe_open(weights, "pt") as f:
-        meta = f.metadata() or {}
-    cfg = json.loads(meta["bpt_config"])
-    binary = meta.get("trained_binary", "True") == "True"
-    geo = {k: cfg[k] for k in ("s1_points", "s1_k", "s2_points", "s2_k", "fuse_slope", "act_threshold")}
-    model = load_model(load_file(weights), binary, **geo)
+    model = load_exported(weights)
+    binary = model.binary
     ds = PNVDataset(data)
     ents = ds.entries("train")
     out = []

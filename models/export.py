@@ -32,14 +32,23 @@ from safetensors.torch import save_file
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from bpt_torch import BPT, BPTConfig, export_state_dict  # noqa: E402
+from bpt_torch import (BPT, BPTConfig, _twin, bake, export_state_dict,  # noqa: E402
+                       make_flip_equivariant)
 
 
 def load_trained(path):
     ck = torch.load(path, map_location="cpu")
     cfg = BPTConfig(**ck["cfg"])
     m = BPT(cfg, binary=bool(ck["binary"]))
-    m.load_state_dict(ck["model"])
+    if any(".parametrizations." in k for k in ck["model"]):
+        # train.py's last.pt of a --flip-equivariant run: the free parameters
+        make_flip_equivariant(m)
+        m.load_state_dict(ck["model"])
+        m = bake(m)
+        if ck.get("hist"):
+            ck = dict(ck, recall=ck["hist"][-1])
+    else:
+        m.load_state_dict(ck["model"])
     return m.eval(), cfg, ck
 
 
@@ -47,11 +56,10 @@ def has_twin_structure(sd):
     """True if the weights carry bpt_torch.make_flip_equivariant's structure
     (checked exactly on the embedding and the fuse layer)."""
     w1 = sd["conv1.weight"][:, :, 0]
-    tw = torch.arange(w1.shape[0]) ^ 1
-    if not torch.equal(w1[tw], w1 * torch.tensor([-1.0, -1.0, 1.0])):
+    if not torch.equal(w1[_twin(w1.shape[0])], w1 * torch.tensor([-1.0, -1.0, 1.0])):
         return False
     wf = sd["conv_fuse.0.weight"][:, :, 0]
-    return bool(torch.equal(wf[:, torch.arange(wf.shape[1]) ^ 1], wf))
+    return bool(torch.equal(wf[:, _twin(wf.shape[1])], wf))
 
 
 def export(ckpt, out, bpt=None, precision=None, convert="target/release/bpt-convert"):
@@ -105,7 +113,8 @@ def runtime_recall(blob, bench, convert="target/release/bpt-convert", chunk=200)
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("ckpt", nargs="?", help="best.pt / last.pt of train.py")
+    ap.add_argument("ckpt", nargs="?", help="best.pt / last.pt of train.py (last.pt of a "
+                    "--flip-equivariant run is baked: bpt_torch.bake)")
     ap.add_argument("-o", "--out", help="safetensors output")
     ap.add_argument("--runtime-recall", default=None, metavar="BLOB",
                     help="recall of BLOB through bpt-convert on --bench's test split")

@@ -52,11 +52,9 @@ def load_points(path):
 def run_parity(convert=None, bench=None, n_bench=6, verbose=True):
     """Returns (n_checked, failures, worst)."""
     import torch
-    from safetensors import safe_open
-    from safetensors.torch import load_file
 
     sys.path.insert(0, HERE)
-    from bpt_torch import load_model
+    from bpt_torch import load_exported
 
     torch.set_num_threads(min(2, os.cpu_count() or 1))
     convert = find_convert(convert)
@@ -67,13 +65,7 @@ def run_parity(convert=None, bench=None, n_bench=6, verbose=True):
         for p in (st, blob):
             if not os.path.exists(p):
                 raise FileNotFoundError(f"{p} is missing")
-        with safe_open(st, "pt") as fh:
-            meta = fh.metadata() or {}
-        cfg = json.loads(meta["bpt_config"]) if "bpt_config" in meta else {}
-        geo = {k: cfg[k] for k in ("s1_points", "s1_k", "s2_points", "s2_k", "fuse_slope",
-                                   "act_threshold") if k in cfg}
-        sd = {k: v.float() for k, v in load_file(st).items()}
-        model = load_model(sd, precision == "binary", **geo)
+        model = load_exported(st, precision == "binary")
         s1 = model.cfg.s1_points
         clouds = sorted(glob.glob(os.path.join(ROOT, "tests", "fixtures", "clouds", "*.npy")))
         clouds = [c for c in clouds if np.load(c, mmap_mode="r").shape[0] >= s1]

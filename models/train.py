@@ -88,6 +88,7 @@ class Data:
         self.train_xy = xy
         tr = (self.ds.meta or {}).get("train", {})
         self.neg_radius = float(tr.get("negative_radius_m", 50.0))
+        self.pos_radius = float(tr.get("positive_radius_m", 10.0))
         self.usable = [i for i in range(self.n_train)
                        if len(self.tq[i]["positives"]) >= 2 and len(self.tq[i]["negatives"]) >= 9]
         # test split: global indices grouped by run, and positions
@@ -179,7 +180,7 @@ def yaw_augment(x, rng, mode, jitter_deg):
     return torch.stack([c * x0 - s * y0, s * x0 + c * y0, x[..., 2]], dim=-1)
 
 
-def sample_groups(data, q, rng, cache, n_groups, hard_frac=0.5, n_cand=400, pos_radius=10.0):
+def sample_groups(data, q, rng, cache, n_groups, hard_frac=0.5, n_cand=400):
     """n_groups groups of 3 submaps (an anchor and 2 of its positives, all
     three within pos_radius of each other, so that each member is an anchor
     whose positives are the other two). The group anchors are more than
@@ -188,7 +189,7 @@ def sample_groups(data, q, rng, cache, n_groups, hard_frac=0.5, n_cand=400, pos_
     descriptor cache, half of the further anchors are hard (nearest in
     descriptor space to the anchors chosen so far among n_cand random
     candidates), the rest random. Returns the flat index list (3 per group)."""
-    xy = data.train_xy
+    xy, pos_radius = data.train_xy, data.pos_radius
     sep = data.neg_radius + 2 * pos_radius
     anchors = [q]
     n_hard = int(round((n_groups - 1) * hard_frac)) if cache is not None else 0
