@@ -8,31 +8,12 @@
 //! (models/MODEL_CARD.md). Nothing in the runtime knows about that structure:
 //! this test checks that the shipped weights carry it.
 
+mod common;
+
 use bpt_convert::blobfile::AlignedBytes;
 use bpt_convert::demo;
 use bpt_rt::Model;
-use std::path::PathBuf;
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn describe(model: &Model<'_>, pts: &[[f32; 3]]) -> Vec<f32> {
-    let mut arena = vec![0u8; model.arena_bytes(pts.len())];
-    let mut out = vec![0f32; model.d_out()];
-    model.describe(pts, &mut arena, &mut out).expect("describe");
-    out
-}
-
-fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
-    let num: f64 = a
-        .iter()
-        .zip(b)
-        .map(|(x, y)| (f64::from(*x) - f64::from(*y)).powi(2))
-        .sum();
-    let den: f64 = a.iter().map(|x| f64::from(*x).powi(2)).sum();
-    (num / den.max(1e-30)).sqrt()
-}
+use common::{describe, rel_l2, root};
 
 /// Descriptor of the 180-degree-rotated submap vs the submap, on the first
 /// frames of the shipped sample sequence; returns the worst relative L2
