@@ -195,6 +195,18 @@ def bin_step(x, t, lo=0.0, hi=1.0):
     return _StepSTE.apply(x, t, lo, hi)
 
 
+def attention_step(s, col, a, thr):
+    """H(A) by the tie-free rule (docs/MODEL-READING.md, item 7): the bit is
+    S >= thr * (1e-9 + column sum) in float64 on the float32 values, so two
+    equal rows dominating a column give 0 in any summation order (an f32
+    quotient A would be exactly 0.5 there). The gradient is bin_step's on A."""
+    with torch.no_grad():
+        t = torch.tensor(thr, dtype=torch.float32).item()  # the blob keeps an f32
+        exact = (s.double() >= t * (ATTN_EPS + col.double())).to(a.dtype)
+    h = bin_step(a, thr)
+    return h + (exact - h).detach()
+
+
 def mean_abs(x, dims, exact):
     """mean |x| over dims (keepdim). exact: float64 then cast to float32 (eval)."""
     if exact:
@@ -297,11 +309,12 @@ class SA(nn.Module):
             e = torch.matmul(q, q.transpose(1, 2))
         z = torch.exp(e - e.max(dim=-1, keepdim=True).values)
         s = z / z.sum(dim=-1, keepdim=True)
-        a = s / (ATTN_EPS + s.sum(dim=1, keepdim=True))  # column-normalised
+        col = s.sum(dim=1, keepdim=True)
+        a = s / (ATTN_EPS + col)  # column-normalised
         if binary:
             beta_a = mean_abs(a, (1, 2), not tr)
             beta_v = mean_abs(v, (1, 2), not tr)
-            ha = bin_step(a, thr)
+            ha = attention_step(s, col, a, thr)
             vs = bin_sign(v)
             r = (beta_v * beta_a) * torch.matmul(ha.transpose(1, 2), vs)
             t = binary_linear(x - r, self.trans_conv, "sign", thr, tr)

@@ -318,8 +318,16 @@ def softmax_rows(e, ar):
 
 
 def column_normalise(s, ar):
-    """A[i][j] = S[i][j] / (1e-9 + sum_i' S[i'][j])."""
-    return s / (F32(ATTN_EPS) + ar.col_sum(s))
+    """A[i][j] = S[i][j] / (1e-9 + sum_i' S[i'][j]); returns (A, column sums)."""
+    col = ar.col_sum(s)
+    return s / (F32(ATTN_EPS) + col), col
+
+
+def attention_bits(s, col, thr):
+    """H(A) by the tie-free rule (docs/MODEL-READING.md, item 7):
+    S[i][j] >= thr * (1e-9 + col[j]) in float64 on the float32 values, as float64."""
+    bound = F64(thr) * (ATTN_EPS + col.astype(F64))
+    return np.where(s.astype(F64) >= bound, 1.0, 0.0)
 
 
 # ---------------------------------------------------------------- binarizers
@@ -441,9 +449,9 @@ def offset_attention(sd, cfg, i, x, precision, ar, trace, hook):
         e_int = q_s @ q_s.T  # exact integers
         e = (beta_q * beta_q) * e_int.astype(F32)
         s = softmax_rows(e, ar)
-        a = column_normalise(s, ar)
+        a, col = column_normalise(s, ar)
         beta_a = mean_abs(a)
-        h_a = heaviside(a, thr)
+        h_a = attention_bits(s, col, thr)
         beta_v = mean_abs(v)
         v_s = sign(v)
         r_int = h_a.T @ v_s  # R[j][c] = sum_i sign(V[i][c]) H(A[i][j]), exact
@@ -464,7 +472,7 @@ def offset_attention(sd, cfg, i, x, precision, ar, trace, hook):
         v = ar.conv(x, w_v, b_v)
         e = q @ q.T
         s = softmax_rows(e, ar)
-        a = column_normalise(s, ar)
+        a, _ = column_normalise(s, ar)
         r = a.T @ v  # R[j][c] = sum_i V[i][c] A[i][j]
         trace(f"{p}.attention", e=_summ(e),
               e_row_std=float(e.astype(F64).std(axis=1).mean()),

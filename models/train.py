@@ -313,11 +313,20 @@ def main(argv=None):
     log(fh, f"{len(data.usable)} usable training queries of {data.n_train}")
 
     model = BPT(cfg, binary=binary)
+    flip_done = False
     if a.init_from:
         ck0 = torch.load(a.init_from)
         if ck0["cfg"] != cfg.to_dict():
             raise SystemExit(f"--init-from {a.init_from}: configuration differs")
         sd0 = ck0["model"]
+        if any(".parametrizations." in k for k in sd0):
+            # a flip-equivariant checkpoint (a warm restart with a new lr
+            # schedule): the structure has to exist before its weights load
+            if not a.flip_equivariant:
+                raise SystemExit(f"--init-from {a.init_from} is flip-equivariant: "
+                                 "add --flip-equivariant")
+            make_flip_equivariant(model)
+            flip_done = True
         if a.init_prefixes:
             pre = tuple(x.strip() for x in a.init_prefixes.split(",") if x.strip())
             sd0 = {k: v for k, v in sd0.items() if k.startswith(pre)}
@@ -339,7 +348,7 @@ def main(argv=None):
                 if a.sa_bias_init is not None:
                     sa.after_norm.bias.fill_(a.sa_bias_init)
         log(fh, f"init: q_conv x{a.qk_init_scale}, after_norm.bias = {a.sa_bias_init}")
-    if a.flip_equivariant:
+    if a.flip_equivariant and not flip_done:
         make_flip_equivariant(model)
         log(fh, "flip-equivariant twin-channel structure")
     n_par = sum(p.numel() for p in model.parameters())

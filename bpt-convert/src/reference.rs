@@ -7,7 +7,7 @@
 //! multiply-add); with an fp blob, full precision.
 
 use bpt_core::format::{f16_to_f32, Binarizer, BinaryLayer, RealLayer, RealWeights, Transformer};
-use bpt_core::Blob;
+use bpt_core::{attention, Blob};
 
 /// Weight `(i, o)` of a real layer, widened to f32.
 fn weight(l: &RealLayer<'_>, i: usize, o: usize) -> f32 {
@@ -187,11 +187,14 @@ fn softmax_rows(e: &mut [Vec<f32>]) {
     }
 }
 
-fn column_normalise(s: &[Vec<f32>]) -> Vec<Vec<f32>> {
-    let n = s.len();
-    let col: Vec<f32> = (0..n)
+fn column_sums(s: &[Vec<f32>]) -> Vec<f32> {
+    (0..s.len())
         .map(|j| s.iter().map(|r| r[j]).sum::<f32>())
-        .collect();
+        .collect()
+}
+
+fn column_normalise(s: &[Vec<f32>]) -> Vec<Vec<f32>> {
+    let col = column_sums(s);
     s.iter()
         .map(|r| {
             r.iter()
@@ -261,9 +264,19 @@ pub fn describe(blob: &Blob<'_>, points: &[[f32; 3]]) -> Vec<f32> {
                 let a = column_normalise(&energy);
                 let beta_a = mean_abs(&a);
                 let beta_v = mean_abs(&v);
-                let ab: Vec<Vec<f32>> = a
+                // H(A) by the tie-free rule (bpt_core::attention), on S and
+                // the column sums, in f64
+                let col = column_sums(&energy);
+                let ab: Vec<Vec<f32>> = energy
                     .iter()
-                    .map(|r| r.iter().map(|&v| beta_a * step(v, act)).collect())
+                    .map(|r| {
+                        r.iter()
+                            .zip(&col)
+                            .map(|(&v, &cs)| {
+                                beta_a * f32::from(u8::from(attention::bit(v, act, cs)))
+                            })
+                            .collect()
+                    })
                     .collect();
                 let vb: Vec<Vec<f32>> = v
                     .iter()

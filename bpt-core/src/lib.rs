@@ -15,6 +15,8 @@
 //! - [`kernels`]: popcount dot products (the two forms of the contract) and
 //!   the f32 GEMM used by the real-valued layers. Every kernel has a naive
 //!   twin in [`kernels::naive`] that the tests compare against.
+//! - [`attention`]: the rule that binarizes the attention map without the
+//!   tie an f32 quotient leaves at `A = 1/2`.
 //! - [`crc32`]: the checksum (IEEE 802.3 polynomial, table-driven, `const`).
 //!
 //! ## Determinism
@@ -33,6 +35,7 @@
 #[cfg(feature = "std")]
 extern crate std;
 
+pub mod attention;
 pub mod bits;
 pub mod config;
 pub mod crc32;

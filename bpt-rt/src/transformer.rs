@@ -13,10 +13,10 @@ use crate::arena::Carver;
 use crate::binary_linear::{self as bl, mean, sum_abs};
 use crate::error::Error;
 use crate::model::Stage;
-use bpt_core::bits;
 use bpt_core::format::{BinaryLayer, RealLayer, TransformerLayers};
 use bpt_core::kernels::{and_dots, gemm, relu, xor_dots};
 use bpt_core::ModelConfig;
+use bpt_core::{attention, bits};
 
 /// What stage 2 hands to the binary transformer: `F1` as bits.
 pub(crate) struct BinaryInput<'a> {
@@ -247,15 +247,19 @@ pub(crate) fn run_binary(
                 *c += v;
             }
         }
-        // Pass 2: A = S / (1e-9 + colsum), bits of H(A) transposed, sum A.
-        s.at.fill(0);
+        // sum_ij A[i][j] = sum_j colsum_j / (1e-9 + colsum_j) (to rounding);
+        // then colsum_j becomes column j's threshold of H(A) (`attention`).
         let mut a_sum = 0.0f64;
+        for cs in s.colsum.iter_mut() {
+            a_sum += (*cs / (1e-9 + *cs)) as f64;
+            *cs = attention::column_threshold(cfg.act_threshold, *cs);
+        }
+        // Pass 2: bits of H(A) transposed: S[i][j] >= threshold_j.
+        s.at.fill(0);
         for i in 0..n {
             binary_attention_row(s.qb, wq, qk, i, s.etable, s.dots, &mut s.row[..n]);
-            for (j, (&v, &cs)) in s.row[..n].iter().zip(s.colsum.iter()).enumerate() {
-                let a = v / (1e-9 + cs);
-                a_sum += a as f64;
-                if a >= cfg.act_threshold {
+            for (j, (&v, &th)) in s.row[..n].iter().zip(s.colsum.iter()).enumerate() {
+                if v >= th {
                     bits::set(row_mut(s.at, j, wn), i);
                 }
             }
