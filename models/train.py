@@ -42,8 +42,8 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from bpt_torch import (BPT, BPTConfig, bake, geometry, make_flip_equivariant,  # noqa: E402
-                       symmetrize_bn_stats)
+from bpt_torch import (BPT, BPTConfig, bake, geometry, load_exported,  # noqa: E402
+                       make_flip_equivariant, symmetrize_bn_stats)
 from pnv_dataset import PNVDataset, evaluate_recall  # noqa: E402
 
 
@@ -244,6 +244,22 @@ def group_quadruplet(d, n_groups, rng, m1=0.5, m2=0.2):
     return (l1 + l2).mean(), l1.mean(), l2.mean()
 
 
+def relational_distill(d, t):
+    """Distance-wise relational distillation (Park et al., RKD-D): the
+    pairwise L2 distances of the student's descriptors d, divided by their
+    mean, match the teacher's t (smooth L1). Neither descriptor space has to
+    match the other; only the geometry of the batch does."""
+    n = d.shape[0]
+    off = ~torch.eye(n, dtype=torch.bool)
+
+    def dist(x):
+        sq = ((x[:, None, :] - x[None, :, :]) ** 2).sum(-1)[off]
+        r = torch.sqrt(sq + 1e-12)
+        return r / r.mean().clamp_min(1e-6)
+
+    return torch.nn.functional.smooth_l1_loss(dist(d), dist(t.detach()))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", required=True)
@@ -293,6 +309,10 @@ def main(argv=None):
     ap.add_argument("--init-prefixes", default=None,
                     help="with --init-from: only tensors whose names start with one of these "
                          "(comma-separated), e.g. the FP front end conv1,bn1,conv2,bn2,gather_local_")
+    ap.add_argument("--distill", default=None,
+                    help="an exported FP model (safetensors) as a teacher: adds "
+                         "--distill-weight x relational distillation of the batch's distances")
+    ap.add_argument("--distill-weight", type=float, default=1.0)
     ap.add_argument("--resume", default=None, help="last.pt to continue from")
     ap.add_argument("--schedule-start", default=None,
                     help="UTC HH:MM the run first started (with --resume: the lr schedule continues)")
@@ -351,6 +371,14 @@ def main(argv=None):
     if a.flip_equivariant and not flip_done:
         make_flip_equivariant(model)
         log(fh, "flip-equivariant twin-channel structure")
+    teacher = None
+    if a.distill:
+        teacher = load_exported(a.distill).eval()
+        for p_ in teacher.parameters():
+            p_.requires_grad_(False)
+        if teacher.cfg.to_dict() != cfg.to_dict():
+            raise SystemExit(f"--distill {a.distill}: configuration differs")
+        log(fh, f"teacher {a.distill} (binary={teacher.binary}), weight {a.distill_weight}")
     n_par = sum(p.numel() for p in model.parameters())
     log(fh, f"{n_par} parameters")
     opt = torch.optim.Adam(model.parameters(), lr=a.lr)
@@ -417,6 +445,7 @@ def main(argv=None):
     cache = None
     t_start = time.time()
     run_loss, run_n, run_active, t_win = 0.0, 0, 0, time.time()
+    run_kd = 0.0
     step = step0
     order = []
     while step < total:
@@ -441,6 +470,12 @@ def main(argv=None):
             loss, l1, l2 = group_quadruplet(d, a.groups, rng, a.margin1, a.margin2)
         else:
             loss, l1, l2 = lazy_quadruplet(d[0], d[1:3], d[3:11], d[11], a.margin1, a.margin2)
+        if teacher is not None:
+            with torch.no_grad():
+                dt_ = teacher(x, geo)
+            kd = relational_distill(d, dt_)
+            run_kd += kd.item()
+            loss = loss + a.distill_weight * kd
         opt.zero_grad(set_to_none=True)
         if loss.item() > 0:
             loss.backward()
@@ -453,8 +488,10 @@ def main(argv=None):
             el = time.time() - t_win
             log(fh, f"step {step}/{total} ep {step / spe:.2f} loss {run_loss / run_n:.4f} "
                     f"active {run_active}/{run_n} lr {lr_at(step):.2e} "
-                    f"{el / run_n:.3f} s/step |d| {d.norm(dim=1).mean().item():.2f}")
+                    f"{el / run_n:.3f} s/step |d| {d.norm(dim=1).mean().item():.2f}"
+                    + (f" distill {run_kd / run_n:.4f}" if teacher is not None else ""))
             run_loss, run_n, run_active, t_win = 0.0, 0, 0, time.time()
+            run_kd = 0.0
         if step % a.eval_every == 0:
             cache = do_eval(step, a.hard_frac > 0)
     if not hist or hist[-1]["step"] != step:
