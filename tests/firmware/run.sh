@@ -36,7 +36,7 @@ PLACEDB_FRAMES=(5 6 25 53 80 104 105 140 170 190 207 225)
 # As `bpt-convert demo`: the exclusion window (here in stored frames), the
 # acceptance ratio of the nearest to the median distance, the ground-truth
 # radius in metres.
-PLACEDB_OPTS=(--exclude 1 --ratio 0.45 --gt-radius 25)
+PLACEDB_OPTS=(--exclude 1 --ratio 0.5 --gt-radius 25)
 export CARGO_TERM_COLOR=never
 t_start=$(date +%s)
 
