@@ -43,7 +43,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 from bpt_torch import (BPT, BPTConfig, bake, geometry, load_exported,  # noqa: E402
-                       make_flip_equivariant, symmetrize_bn_stats)
+                       is_flip_equivariant, make_flip_equivariant, symmetrize_bn_stats)
 from pnv_dataset import PNVDataset, evaluate_recall  # noqa: E402
 
 
@@ -305,7 +305,8 @@ def main(argv=None):
                     help="twin-channel weight structure: descriptor invariant to a 180 degree yaw "
                          "(bpt_torch.make_flip_equivariant; the network is still MODEL.md's)")
     ap.add_argument("--init-from", default=None,
-                    help="best.pt whose weights start this run (e.g. the FP model for a binary run)")
+                    help="best.pt / last.pt whose weights start this run with a fresh optimiser and "
+                         "schedule (e.g. the FP model for a binary run, or a warm restart)")
     ap.add_argument("--init-prefixes", default=None,
                     help="with --init-from: only tensors whose names start with one of these "
                          "(comma-separated), e.g. the FP front end conv1,bn1,conv2,bn2,gather_local_")
@@ -333,7 +334,6 @@ def main(argv=None):
     log(fh, f"{len(data.usable)} usable training queries of {data.n_train}")
 
     model = BPT(cfg, binary=binary)
-    flip_done = False
     if a.init_from:
         ck0 = torch.load(a.init_from)
         if ck0["cfg"] != cfg.to_dict():
@@ -346,7 +346,6 @@ def main(argv=None):
                 raise SystemExit(f"--init-from {a.init_from} is flip-equivariant: "
                                  "add --flip-equivariant")
             make_flip_equivariant(model)
-            flip_done = True
         if a.init_prefixes:
             pre = tuple(x.strip() for x in a.init_prefixes.split(",") if x.strip())
             sd0 = {k: v for k, v in sd0.items() if k.startswith(pre)}
@@ -368,7 +367,7 @@ def main(argv=None):
                 if a.sa_bias_init is not None:
                     sa.after_norm.bias.fill_(a.sa_bias_init)
         log(fh, f"init: q_conv x{a.qk_init_scale}, after_norm.bias = {a.sa_bias_init}")
-    if a.flip_equivariant and not flip_done:
+    if a.flip_equivariant and not is_flip_equivariant(model):
         make_flip_equivariant(model)
         log(fh, "flip-equivariant twin-channel structure")
     teacher = None

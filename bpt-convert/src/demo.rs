@@ -14,8 +14,8 @@
 //!
 //! **Ground truth** comes from the poses: frame `i` *revisits* a place when
 //! some frame `j` that is eligible for the query (in the database and older
-//! than the exclusion window) lies within `--gt-radius` metres (25 m, the positive radius of the PointNetVLAD
-//! protocol that `eval` uses). A
+//! than the exclusion window) lies within `--gt-radius` metres (25 m, the
+//! positive radius of the PointNetVLAD protocol that `eval` uses). A
 //! detected closure `i -> j` is *true* when frame `j` lies within
 //! `--gt-radius` of frame `i`. Recall = true closures / revisiting frames;
 //! precision = true closures / detected closures.
@@ -27,7 +27,8 @@
 //! distance from the query to every eligible stored descriptor (`--ratio`,
 //! default 0.5: the largest ratio whose precision is at least 90 % on the
 //! benchmark's training split for the shipped model,
-//! `models/calibrate_demo.py`; models/MODEL_CARD.md). `--threshold T` sets an absolute L2 distance instead.
+//! `models/calibrate_demo.py`; models/MODEL_CARD.md). `--threshold T` sets
+//! an absolute L2 distance instead.
 //! The demo also prints the precision/recall trade-off over all thresholds
 //! of the chosen kind, so another operating point can be picked knowingly.
 //!

@@ -187,22 +187,21 @@ fn softmax_rows(e: &mut [Vec<f32>]) {
     }
 }
 
-fn column_sums(s: &[Vec<f32>]) -> Vec<f32> {
-    (0..s.len())
+/// `A = S / (1e-9 + column sums)`, and the column sums.
+fn column_normalise(s: &[Vec<f32>]) -> (Vec<Vec<f32>>, Vec<f32>) {
+    let col: Vec<f32> = (0..s.len())
         .map(|j| s.iter().map(|r| r[j]).sum::<f32>())
-        .collect()
-}
-
-fn column_normalise(s: &[Vec<f32>]) -> Vec<Vec<f32>> {
-    let col = column_sums(s);
-    s.iter()
+        .collect();
+    let a = s
+        .iter()
         .map(|r| {
             r.iter()
                 .enumerate()
                 .map(|(j, &v)| v / (1e-9 + col[j]))
                 .collect()
         })
-        .collect()
+        .collect();
+    (a, col)
 }
 
 fn transpose(x: &[Vec<f32>]) -> Vec<Vec<f32>> {
@@ -261,12 +260,11 @@ pub fn describe(blob: &Blob<'_>, points: &[[f32; 3]]) -> Vec<f32> {
                     })
                     .collect();
                 softmax_rows(&mut energy);
-                let a = column_normalise(&energy);
+                let (a, col) = column_normalise(&energy);
                 let beta_a = mean_abs(&a);
                 let beta_v = mean_abs(&v);
                 // H(A) by the tie-free rule (bpt_core::attention), on S and
                 // the column sums, in f64
-                let col = column_sums(&energy);
                 let ab: Vec<Vec<f32>> = energy
                     .iter()
                     .map(|r| {
@@ -324,7 +322,7 @@ pub fn describe(blob: &Blob<'_>, points: &[[f32; 3]]) -> Vec<f32> {
                     })
                     .collect();
                 softmax_rows(&mut energy);
-                let a = column_normalise(&energy);
+                let (a, _) = column_normalise(&energy);
                 let vt = transpose(&v);
                 let at = transpose(&a);
                 let d: Vec<Vec<f32>> = (0..n)

@@ -123,27 +123,9 @@ mod tests {
         }
     }
 
-    #[test]
-    fn threshold_matches_the_f64_rule_on_random_inputs() {
-        let mut state = 0x9e37_79b9_7f4a_7c15u64;
-        let mut next = || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state
-        };
-        for _ in 0..200_000 {
-            let r = next();
-            let t = (r >> 40) as f32 / (1u64 << 24) as f32; // [0, 1)
-            let c = f32::from_bits(((r as u32) & 0x3fff_ffff) | 0x3000_0000); // (~5e-10, 4)
-            check(t, c);
-            // an entry right at the f32 quotient the contract would compute
-            let q = (1e-9f32 + c) * t;
-            for s in [q, next_up(q), next_down(q)] {
-                assert_eq!(s >= column_threshold(t, c), bit(s, t, c));
-            }
-        }
-    }
+    // Random thresholds and column sums: `kernels::selftest`
+    // (`attention_thresholds`), which runs on every target, the Cortex-M
+    // images included (bpt-core/tests/kernels.rs on the host).
 
     /// The tie this rule settles: two equal rows dominating a column give an
     /// f32 quotient of exactly 1/2, but the bit is 0 in every summation order.

@@ -16,6 +16,7 @@
 
 use super::naive;
 use super::{Kernels, Path};
+use crate::attention;
 use crate::format::{f16_to_f32, RealWeights};
 
 /// A kernel result that differs from its naive twin.
@@ -90,7 +91,9 @@ pub fn run_all_with(report: &mut dyn FnMut(Event)) -> Result<usize, SelftestFail
         }
     }
     // The entry points `debug_assert!` consistent lengths: no short inputs.
-    let cases = run_cases(&DISPATCH, "dispatch", false)? + real_weights("dispatch")?;
+    let cases = run_cases(&DISPATCH, "dispatch", false)?
+        + real_weights("dispatch")?
+        + attention_thresholds("dispatch")?;
     report(Event::Dispatch {
         path: super::active().path,
         cases,
@@ -499,4 +502,43 @@ fn real_weights(name: &'static str) -> Result<usize, SelftestFailure> {
         cases += 2;
     }
     Ok(cases)
+}
+
+/// [`attention::column_threshold`] against its f64 twin [`attention::bit`]:
+/// for random thresholds and column sums, the entries at the f32 quotient
+/// the contract computes, at the threshold, and one ulp either side of each
+/// decide alike. Shape `[case, 0, 0, 0]`, output the entry's bits; expected
+/// is the f64 rule's bit, got the threshold comparison's.
+fn attention_thresholds(name: &'static str) -> Result<usize, SelftestFailure> {
+    const CASES: usize = 4096;
+    let mut rng = Rng::new(0x6A09_E667_F3BC_C909);
+    for case in 0..CASES {
+        let r = rng.next_u64();
+        let t = ((r >> 40) | 1) as f32 / (1u64 << 24) as f32; // (0, 1)
+        let c = f32::from_bits(((r as u32) & 0x3fff_ffff) | 0x3000_0000); // (~5e-10, 4)
+        let th = attention::column_threshold(t, c);
+        let q = (1e-9f32 + c) * t; // > 0, as th
+        for v in [q, th] {
+            for s in [
+                v,
+                f32::from_bits(v.to_bits() + 1),
+                f32::from_bits(v.to_bits() - 1),
+            ] {
+                let (want, got) = (attention::bit(s, t, c), s >= th);
+                if want != got {
+                    let shape = [case, 0, 0, 0];
+                    let (want, got) = (u32::from(want), u32::from(got));
+                    return Err(fail(
+                        name,
+                        "attention_threshold",
+                        shape,
+                        s.to_bits() as usize,
+                        want,
+                        got,
+                    ));
+                }
+            }
+        }
+    }
+    Ok(CASES)
 }
