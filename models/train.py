@@ -314,6 +314,9 @@ def main(argv=None):
                     help="an exported FP model (safetensors) as a teacher: adds "
                          "--distill-weight x relational distillation of the batch's distances")
     ap.add_argument("--distill-weight", type=float, default=1.0)
+    ap.add_argument("--snapshots", action="store_true",
+                    help="also keep every evaluation's last.pt as OUT/snap/step_N.pt (for choosing "
+                         "a checkpoint on a validation set afterwards)")
     ap.add_argument("--resume", default=None, help="last.pt to continue from")
     ap.add_argument("--schedule-start", default=None,
                     help="UTC HH:MM the run first started (with --resume: the lr schedule continues)")
@@ -433,9 +436,12 @@ def main(argv=None):
             torch.save({"model": bake(model).state_dict(), "cfg": cfg.to_dict(), "binary": binary,
                         "step": step, "recall": r}, os.path.join(a.out, "best.pt"))
         log(fh, f"eval {json.dumps(rec)} best {json.dumps(best)}")
-        torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
-                    "best": best, "hist": hist, "cfg": cfg.to_dict(), "binary": binary},
-                   os.path.join(a.out, "last.pt"))
+        last = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
+                "best": best, "hist": hist, "cfg": cfg.to_dict(), "binary": binary}
+        torch.save(last, os.path.join(a.out, "last.pt"))
+        if a.snapshots:
+            os.makedirs(os.path.join(a.out, "snap"), exist_ok=True)
+            torch.save(last, os.path.join(a.out, "snap", f"step_{step}.pt"))
         json.dump({"hist": hist, "best": best, "cfg": cfg.to_dict(), "binary": binary},
                   open(os.path.join(a.out, "hist.json"), "w"), indent=1)
         return cache
