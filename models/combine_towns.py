@@ -19,8 +19,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 
-import numpy as np
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from pnv_dataset import LOCATIONS_CSV, SUBMAP_DIR, PNVDataset  # noqa: E402
 
 OFFSET_M = 10000.0
 
@@ -38,22 +40,21 @@ def main(argv=None):
         if not os.path.lexists(d):
             os.symlink(os.path.abspath(os.path.join(a.main, r["name"])), d)
     for k, ex in enumerate(a.extra, 1):
-        me = json.load(open(os.path.join(ex, "benchmark.json")))
-        for r in me["runs"]:
-            name = f"x{k}-{r['name']}"
+        town = PNVDataset(ex)
+        for run in town.runs():
+            name = f"x{k}-{run}"
             d = os.path.join(a.out, name)
             os.makedirs(d, exist_ok=True)
-            sub = os.path.join(d, "pointcloud_20m")
+            sub = os.path.join(d, SUBMAP_DIR)
             if not os.path.lexists(sub):
-                os.symlink(os.path.abspath(os.path.join(ex, r["name"], "pointcloud_20m")), sub)
-            loc = np.loadtxt(os.path.join(ex, r["name"], "pointcloud_locations_20m.csv"),
-                             delimiter=",", skiprows=1, ndmin=2)
-            with open(os.path.join(d, "pointcloud_locations_20m.csv"), "w") as f:
+                os.symlink(os.path.abspath(os.path.join(ex, run, SUBMAP_DIR)), sub)
+            loc = town.locations(run)
+            with open(os.path.join(d, LOCATIONS_CSV), "w") as f:
                 f.write("timestamp,northing,easting\n")
-                for t, n, e in loc:
+                for t, n, e in zip(loc["timestamp"], loc["northing"], loc["easting"]):
                     f.write(f"{int(t)},{float(n) + OFFSET_M * k!r},{float(e)!r}\n")
             meta["runs"].append({"name": name, "train": True, "test": False,
-                                 "train_timestamps": [int(t) for t in loc[:, 0]]})
+                                 "train_timestamps": [int(t) for t in loc["timestamp"]]})
     meta["train_runs"] = [r["name"] for r in meta["runs"] if r.get("train", True)]
     meta["combined_from"] = {"main": os.path.abspath(a.main),
                              "extra": [os.path.abspath(x) for x in a.extra], "offset_m": OFFSET_M}
