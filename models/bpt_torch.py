@@ -11,7 +11,8 @@ after_norm}, conv_fuse.0, conv_fuse.1`` and an optional ``head``. Convs are
 ``beta * H(x >= act_threshold)`` with ``beta = mean |x|`` over the layer input
 of the forward pass, per cloud), with straight-through estimators in training:
 
-* weights: identity gradient to the latent weight where ``|W - mu| <= 1``;
+* weights: identity gradient to the latent weight where ``|W - mu| <= 1``
+  (training option: ``max(1, WEIGHT_CLIP_ALPHA * alpha)``, see below);
 * ``sign``: gradient passed where ``|x| <= 1``;
 * ``H(x >= t)``: gradient passed where ``0 <= x <= 1`` (the clip range).
 
@@ -41,6 +42,12 @@ import torch.nn.functional as F
 
 BN_EPS = 1e-5
 ATTN_EPS = 1e-9
+
+# Training only (train.py --weight-clip-alpha): the weight STE passes the
+# gradient where |W - mu| <= max(1, WEIGHT_CLIP_ALPHA * alpha). 0 keeps the plain
+# clip of 1, which freezes latent weights of a layer whose alpha is near 1 (the
+# scaled-up q_conv). Eval (the exported network) does not depend on it.
+WEIGHT_CLIP_ALPHA = 0.0
 
 
 @dataclass
@@ -224,7 +231,8 @@ def binary_weight(w, exact):
         return alpha, wb
     mu = w.mean()
     alpha = w.abs().mean()
-    return alpha, bin_sign(w - mu)
+    clip = max(1.0, WEIGHT_CLIP_ALPHA * float(alpha.detach())) if WEIGHT_CLIP_ALPHA else 1.0
+    return alpha, bin_sign(w - mu, clip)
 
 
 # ---------------------------------------------------------------- layers

@@ -42,6 +42,7 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
+import bpt_torch  # noqa: E402
 from bpt_torch import (BPT, BPTConfig, bake, geometry, load_exported,  # noqa: E402
                        is_flip_equivariant, make_flip_equivariant, symmetrize_bn_stats)
 from pnv_dataset import PNVDataset, evaluate_recall  # noqa: E402
@@ -317,12 +318,16 @@ def main(argv=None):
     ap.add_argument("--snapshots", action="store_true",
                     help="also keep every evaluation's last.pt as OUT/snap/step_N.pt (for choosing "
                          "a checkpoint on a validation set afterwards)")
+    ap.add_argument("--weight-clip-alpha", type=float, default=0.0,
+                    help="weight STE clip max(1, K * alpha) instead of 1 (0 = off; "
+                         "bpt_torch.WEIGHT_CLIP_ALPHA)")
     ap.add_argument("--resume", default=None, help="last.pt to continue from")
     ap.add_argument("--schedule-start", default=None,
                     help="UTC HH:MM the run first started (with --resume: the lr schedule continues)")
     a = ap.parse_args(argv)
 
     torch.set_num_threads(a.threads)
+    bpt_torch.WEIGHT_CLIP_ALPHA = a.weight_clip_alpha
     torch.manual_seed(a.seed)
     rng = np.random.default_rng(a.seed)
     os.makedirs(a.out, exist_ok=True)
