@@ -231,7 +231,7 @@ def binary_weight(w, exact):
         return alpha, wb
     mu = w.mean()
     alpha = w.abs().mean()
-    clip = max(1.0, WEIGHT_CLIP_ALPHA * float(alpha.detach())) if WEIGHT_CLIP_ALPHA else 1.0
+    clip = max(1.0, WEIGHT_CLIP_ALPHA * float(alpha.detach()))
     return alpha, bin_sign(w - mu, clip)
 
 
