@@ -1,0 +1,149 @@
+#!/usr/bin/env python3
+"""Straight-through estimators of the training reference (models/bpt_torch.py).
+
+    python3 models/test_ste.py
+    pytest models/test_ste.py
+
+Checks the gradients the binarizers pass in training:
+
+* ``bin_sign``: forward sign with sign(0) = +1; gradient passed where
+  ``|x| <= clip`` and zero outside;
+* ``bin_step``: forward ``H(x >= t)``; gradient passed where ``lo <= x <= hi``;
+* ``binary_weight``: the weight STE clip is 1 with ``WEIGHT_CLIP_ALPHA = 0``
+  (a latent weight at ``|W - mu| = 1.8`` gets no gradient of its own) and
+  ``max(1, K alpha)`` with ``K > 0`` (the same weight gets the full
+  straight-through gradient when ``K alpha >= 1.8``); the forward value and the
+  exact (eval) path do not depend on ``K``.
+
+Without torch the test is skipped (exit 0 with a message), like test_parity.py.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _torch():
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        return None
+    sys.path.insert(0, HERE)
+    import bpt_torch
+
+    return bpt_torch
+
+
+def check_sign(bt):
+    import torch
+
+    x = torch.tensor([-2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 1.0001, 3.0], requires_grad=True)
+    y = bt.bin_sign(x, 1.0)
+    assert y.tolist() == [-1, -1, -1, 1, 1, 1, 1, 1], y
+    y.backward(torch.arange(1.0, 9.0))
+    # gradient passed where |x| <= 1, each entry's own upstream value
+    assert x.grad.tolist() == [0, 2, 3, 4, 5, 6, 0, 0], x.grad
+    x.grad = None
+    bt.bin_sign(x, 2.5).sum().backward()
+    assert x.grad.tolist() == [1, 1, 1, 1, 1, 1, 1, 0], x.grad
+
+
+def check_step(bt):
+    import torch
+
+    x = torch.tensor([-0.1, 0.0, 0.3, 0.5, 0.7, 1.0, 1.2], requires_grad=True)
+    y = bt.bin_step(x, 0.5)
+    assert y.tolist() == [0, 0, 0, 1, 1, 1, 1], y
+    y.sum().backward()
+    assert x.grad.tolist() == [0, 1, 1, 1, 1, 1, 0], x.grad
+
+
+def _upstream():
+    import torch
+
+    return torch.tensor([[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]])
+
+
+def expected_grad(w0, u, clip):
+    """d/dW of <u, sign(W - mean W)> through the STE: m u - mean(m u), m = |W - mu| <= clip."""
+    m = ((w0 - w0.mean()).abs() <= clip).to(u.dtype)
+    return m * u - (m * u).mean()
+
+
+def weight_grads(bt, w0, k):
+    import torch
+
+    old = bt.WEIGHT_CLIP_ALPHA
+    bt.WEIGHT_CLIP_ALPHA = k
+    try:
+        w = w0.clone().requires_grad_(True)
+        UPSTREAM = _upstream()
+        alpha, wb = bt.binary_weight(w, exact=False)
+        wb.backward(UPSTREAM)
+        exact_alpha, exact_wb = bt.binary_weight(w0, exact=True)
+        return float(alpha.detach()), wb.detach(), w.grad.clone(), float(exact_alpha), exact_wb
+    finally:
+        bt.WEIGHT_CLIP_ALPHA = old
+
+
+def check_weight_clip(bt):
+    import torch
+
+    # one row whose mean is 0 and whose alpha (mean |W|) is 0.95; the entry at
+    # 1.8 is outside the plain clip of 1 and inside 3 * 0.95 = 2.85
+    w0 = torch.tensor([[1.8, -1.8, 0.5, -0.5, 0.55, -0.55]])
+    assert abs(float(w0.mean())) < 1e-7
+    assert abs(float(w0.abs().mean()) - 0.95) < 1e-6
+    a0, wb0, g0, ea0, ewb0 = weight_grads(bt, w0, 0.0)
+    a3, wb3, g3, ea3, ewb3 = weight_grads(bt, w0, 3.0)
+    # forward and eval do not depend on K
+    assert torch.equal(wb0, wb3) and torch.equal(ewb0, ewb3) and torch.equal(wb0, ewb0)
+    assert a0 == a3 and ea0 == ea3
+    u = _upstream()
+    assert torch.allclose(g0, expected_grad(w0, u, 1.0), atol=1e-6), g0
+    assert torch.allclose(g3, expected_grad(w0, u, 3.0 * 0.95), atol=1e-6), g3
+    # the entries at |1.8| get no gradient of their own with K = 0 (only the
+    # mean's share) and their full straight-through gradient with K = 3
+    share0 = -float(expected_grad(w0, u, 1.0)[0, 2] - u[0, 2])
+    assert abs(float(g0[0, 0]) + share0) < 1e-6 and abs(float(g0[0, 1]) + share0) < 1e-6, g0
+    assert abs(float(g3[0, 0]) - (1.0 - float(u.mean()))) < 1e-6, g3
+    assert abs(float(g3[0, 1]) - (2.0 - float(u.mean()))) < 1e-6, g3
+    # K * alpha below 1 keeps the clip of 1
+    _, _, g_small, _, _ = weight_grads(bt, w0, 0.5)
+    assert torch.equal(g_small, g0), (g_small, g0)
+
+
+def main():
+    bt = _torch()
+    if bt is None:
+        print("test_ste: torch not installed, skipped")
+        return 0
+    for f in (check_sign, check_step, check_weight_clip):
+        f(bt)
+        print(f"test_ste: {f.__name__} ok")
+    return 0
+
+
+def test_sign():
+    bt = _torch()
+    if bt is not None:
+        check_sign(bt)
+
+
+def test_step():
+    bt = _torch()
+    if bt is not None:
+        check_step(bt)
+
+
+def test_weight_clip():
+    bt = _torch()
+    if bt is not None:
+        check_weight_clip(bt)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
