@@ -51,18 +51,19 @@ def evaluate(snap, out, vals, convert):
         js = os.path.join(out, f"{name}.{town(val)}.json")
         if not (os.path.exists(js) and os.path.getsize(js) > 0):
             if not os.path.exists(blob):
-                log = open(os.path.join(out, name + ".export.log"), "w")
-                subprocess.run([sys.executable, os.path.join(HERE, "export.py"), snap,
-                                "-o", os.path.join(out, name + ".safetensors"), "--bpt", blob,
-                                "--convert", convert], cwd=ROOT, check=True, stdout=log,
-                               stderr=subprocess.STDOUT)
+                with open(os.path.join(out, name + ".export.log"), "w") as log:
+                    subprocess.run([sys.executable, os.path.join(HERE, "export.py"), snap,
+                                    "-o", os.path.join(out, name + ".safetensors"),
+                                    "--bpt", blob, "--convert", convert],
+                                   cwd=ROOT, check=True, stdout=log, stderr=subprocess.STDOUT)
             r = subprocess.run([convert, "eval", blob, "--dataset", val, "--json",
                                 "--baseline", "none"], cwd=ROOT, check=True,
                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
             line = [ln for ln in r.stdout.splitlines() if ln.startswith("{")][-1]
             with open(js, "w") as f:
                 f.write(line + "\n")
-        d = json.load(open(js))
+        with open(js) as f:
+            d = json.load(f)
         res[town(val)] = (d["recall_at_1"], d["recall_at_1pct"])
     return res
 

@@ -80,9 +80,8 @@ def weight_grads(bt, w0, k):
     bt.WEIGHT_CLIP_ALPHA = k
     try:
         w = w0.clone().requires_grad_(True)
-        UPSTREAM = _upstream()
         alpha, wb = bt.binary_weight(w, exact=False)
-        wb.backward(UPSTREAM)
+        wb.backward(_upstream())
         exact_alpha, exact_wb = bt.binary_weight(w0, exact=True)
         return float(alpha.detach()), wb.detach(), w.grad.clone(), float(exact_alpha), exact_wb
     finally:
@@ -107,7 +106,7 @@ def check_weight_clip(bt):
     assert torch.allclose(g3, expected_grad(w0, u, 3.0 * 0.95), atol=1e-6), g3
     # the entries at |1.8| get no gradient of their own with K = 0 (only the
     # mean's share) and their full straight-through gradient with K = 3
-    share0 = -float(expected_grad(w0, u, 1.0)[0, 2] - u[0, 2])
+    share0 = float(u[0, 2:].sum()) / 6  # mean of m u with m = (0, 0, 1, 1, 1, 1)
     assert abs(float(g0[0, 0]) + share0) < 1e-6 and abs(float(g0[0, 1]) + share0) < 1e-6, g0
     assert abs(float(g3[0, 0]) - (1.0 - float(u.mean()))) < 1e-6, g3
     assert abs(float(g3[0, 1]) - (2.0 - float(u.mean()))) < 1e-6, g3
