@@ -383,8 +383,11 @@ def main(argv=None):
         teacher = load_exported(a.distill).eval()
         for p_ in teacher.parameters():
             p_.requires_grad_(False)
-        if teacher.cfg.to_dict() != cfg.to_dict():
-            raise SystemExit(f"--distill {a.distill}: configuration differs")
+        # the teacher reads the student's geometry (FPS/kNN indices), so the
+        # grouping sizes must agree; its widths may differ (a wider student)
+        geo_keys = ("s1_points", "s1_k", "s2_points", "s2_k")
+        if any(getattr(teacher.cfg, k) != getattr(cfg, k) for k in geo_keys):
+            raise SystemExit(f"--distill {a.distill}: grouping configuration differs")
         log(fh, f"teacher {a.distill} (binary={teacher.binary}), weight {a.distill_weight}")
     n_par = sum(p.numel() for p in model.parameters())
     log(fh, f"{n_par} parameters")

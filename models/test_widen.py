@@ -1,0 +1,132 @@
+#!/usr/bin/env python3
+"""The widening of models/widen.py keeps the network's function.
+
+    python3 models/test_widen.py
+    pytest models/test_widen.py
+
+On a small random BPT (binary and FP, with and without the flip-equivariant
+twin structure), with random BN statistics and a scaled-up q_conv so that the
+binary attention is not degenerate, on random clouds:
+
+* the eval-mode descriptors of ``widen(model, 2)`` equal the model's (binary:
+  to float rounding of the FP front end, relative 1e-5; the widened binary
+  layers are exact);
+* the widened model of a flip-equivariant model is still flip-equivariant
+  (the weights keep the twin structure exactly);
+* the same widening without the column halving changes the descriptors (so the
+  comparison can fail).
+
+Without torch the test is skipped (exit 0 with a message), like test_parity.py.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _modules():
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        return None
+    sys.path.insert(0, HERE)
+    import bpt_torch
+    import widen
+
+    return bpt_torch, widen
+
+
+def _model(bt, binary, flip, seed):
+    import torch
+
+    torch.manual_seed(seed)
+    cfg = bt.BPTConfig(c_emb=8, s1_points=32, s1_k=8, c1=16, s2_points=16, s2_k=8, c2=16,
+                       n_sa=2, c_qk=8, c_fuse=32, d_out=0)
+    m = bt.BPT(cfg, binary=binary)
+    with torch.no_grad():
+        for mod in m.modules():
+            if isinstance(mod, torch.nn.BatchNorm1d):
+                mod.running_mean.uniform_(-0.2, 0.2)
+                mod.running_var.uniform_(0.5, 2.0)
+                mod.weight.uniform_(0.5, 1.5)
+                mod.bias.uniform_(-0.5, 0.5)
+        for i in range(1, cfg.n_sa + 1):
+            getattr(m.pt_last, f"sa{i}").q_conv.weight.mul_(10.0)
+    if flip:
+        bt.make_flip_equivariant(m)
+        m = bt.bake(m)
+    return m.eval()
+
+
+def _clouds(n=6, pts=128, seed=1):
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand((n, pts, 3), generator=g) * 2 - 1
+
+
+def _rel(a, b):
+    return float((a - b).abs().max() / a.abs().max().clamp_min(1e-12))
+
+
+def check(bt, wd, binary, flip):
+    import torch
+
+    m = _model(bt, binary, flip, seed=3 + 2 * binary + flip)
+    x = _clouds()
+    w = wd.widen(m, 2).eval()
+    assert w.cfg.c2 == 2 * m.cfg.c2 and w.cfg.c_qk == m.cfg.c_qk
+    with torch.no_grad():
+        d0, d1 = m(x), w(x)
+        bad = wd.widen(m, 2, halve=False).eval()(x)
+    err = _rel(d0, d1)
+    assert err <= 1e-5, f"binary={binary} flip={flip}: widened differs by {err:.3e}"
+    err_bad = _rel(d0, bad)
+    assert err_bad > 1e-2, f"binary={binary} flip={flip}: unhalved widening too close ({err_bad})"
+    if flip:
+        # twin structure kept exactly: W[P][:, P] = W on a hidden layer, W[:, P] = W in the fuse
+        p = bt._twin(w.cfg.c2)
+        wt = w.pt_last.sa1.v_conv.weight[:, :, 0]
+        assert torch.equal(wt[p][:, p], wt)
+        wf = w.conv_fuse[0].weight[:, :, 0]
+        assert torch.equal(wf[:, bt._twin(wf.shape[1])], wf)
+        rot = x * torch.tensor([-1.0, -1.0, 1.0])
+        with torch.no_grad():
+            dr = w(rot)
+        # same squared distances, so the same geometry; the sums differ in order
+        assert _rel(d1, dr) <= 1e-4, f"flip invariance lost: {_rel(d1, dr):.3e}"
+    return err, err_bad
+
+
+def main():
+    mods = _modules()
+    if mods is None:
+        print("test_widen: torch not installed, skipped")
+        return 0
+    bt, wd = mods
+    for binary in (True, False):
+        for flip in (False, True):
+            err, bad = check(bt, wd, binary, flip)
+            print(f"binary={binary!s:5} flip={flip!s:5}: widened rel diff {err:.2e}, "
+                  f"unhalved {bad:.2e}")
+    print("test_widen: ok")
+    return 0
+
+
+def test_widen():
+    mods = _modules()
+    if mods is None:
+        import pytest
+
+        pytest.skip("torch not installed")
+    bt, wd = mods
+    for binary in (True, False):
+        for flip in (False, True):
+            check(bt, wd, binary, flip)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

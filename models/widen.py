@@ -1,0 +1,177 @@
+#!/usr/bin/env python3
+"""Widen a trained BPT's transformer width c2 by channel duplication, keeping
+its function: a warm start for a wider model (train.py --init-from).
+
+    python3 models/widen.py RUN/last.pt --factor 2 -o WIDE.pt [--noise 0.05] \
+        [--check /tmp/bench_seed7 --n-check 24]
+
+Every c2-wide feature x becomes [x; x] (new channel j is old channel
+j mod c2; with c2 even this keeps the twin pairs (2i, 2i+1) of
+``--flip-equivariant``). Layer by layer:
+
+* a layer whose *output* is c2-wide gets its rows (and bias, BN parameters
+  and running statistics) repeated;
+* a layer whose *input* is c2-wide (or a concatenation of c2-wide blocks,
+  conv_fuse.0) gets its columns repeated and halved. For a float layer that
+  is W x = [W/2, W/2] [x; x]. For a binary layer (MODEL.md: alpha *
+  beta * (X_b . sign(W - mean W)) + b), halving W halves alpha = mean |W| and
+  mean W, leaves sign(W - mean W) alone, the doubled input doubles the integer
+  dot product, and beta = mean |x| is unchanged by the repetition: the same
+  output, exactly (the factors are powers of two).
+* q_conv keeps its c_qk outputs (its input is halved as above): doubling
+  them would double Q_b Q_b^T and change the softmax. The offset attention,
+  x - R, trans_conv, after_norm and the residual then all see [x; x].
+
+So the widened network computes the same descriptor (checked with
+``--check``: eval-mode descriptors of validation clouds, old against new).
+Duplicated channels get identical gradients and would stay copies, so
+``--noise S`` adds Gaussian noise of S times each widened tensor's standard
+deviation to the latent weights of the widened layers (projected onto the
+twin structure): a few binary weights near their mean flip, which breaks the
+symmetry at a small, measured cost.
+
+The output is a checkpoint like train.py's last.pt (step 0, no optimiser):
+give it to ``train.py --init-from WIDE.pt --c2 <wide> --c-qk <c_qk>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+import torch
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+from bpt_torch import BPT, BPTConfig, bake, make_flip_equivariant  # noqa: E402
+
+
+def widen_state_dict(sd, cfg, f, col_scale=None):
+    """The plain state dict of cfg widened by factor f in c2 (see module doc)."""
+    c2 = cfg.c2
+    col_scale = 1.0 / f if col_scale is None else col_scale
+    out = {}
+    rep_rows = lambda t: t.repeat(f, *([1] * (t.dim() - 1)))  # noqa: E731
+
+    def rep_cols(t, blocks=1):
+        # columns: `blocks` consecutive c2-wide blocks, each repeated f times, halved
+        parts = t.split(c2, dim=1)
+        assert len(parts) == blocks, (t.shape, blocks)
+        return torch.cat([p.repeat(1, f, *([1] * (t.dim() - 2))) for p in parts], dim=1) * col_scale
+
+    for k, v in sd.items():
+        mod, _, leaf = k.rpartition(".")
+        if leaf == "num_batches_tracked":
+            out[k] = v.clone()
+            continue
+        if mod.startswith("gather_local_1."):
+            if mod.endswith("conv1"):  # in: [f_j - f_c; f_c] (c1 wide), out: c2
+                out[k] = rep_rows(v)
+            elif mod.endswith("conv2"):
+                out[k] = rep_rows(rep_cols(v))
+            else:  # bn1, bn2
+                out[k] = rep_rows(v)
+        elif mod.startswith("pt_last."):
+            if mod.endswith("q_conv") or mod.endswith("k_conv"):
+                out[k] = rep_cols(v)  # c_qk outputs kept
+            elif leaf == "weight" and v.dim() == 3:  # conv1, conv2, v_conv, trans_conv
+                out[k] = rep_rows(rep_cols(v))
+            else:  # biases, BN parameters and statistics
+                out[k] = rep_rows(v)
+        elif mod == "conv_fuse.0":
+            out[k] = rep_cols(v, blocks=cfg.n_sa + 1)
+        else:  # embedding, gather_local_0, conv_fuse.1, head: untouched
+            out[k] = v.clone()
+    return out
+
+
+def widen(plain, factor, halve=True):
+    """A new BPT (plain, no parametrizations) computing what ``plain`` does, with
+    c2 multiplied by ``factor``. ``halve=False`` skips the column scaling (a
+    wrong widening, for the test that this one is exact)."""
+    cfg = plain.cfg
+    wide_cfg = BPTConfig(**{**cfg.to_dict(), "c2": cfg.c2 * factor, "c_qk": cfg.c_qk})
+    wide = BPT(wide_cfg, binary=plain.binary)
+    sd = widen_state_dict(plain.state_dict(), cfg, factor, 1.0 / factor if halve else 1.0)
+    wide.load_state_dict(sd)
+    return wide.train(plain.training)
+
+
+WIDENED = ("gather_local_1.conv", "pt_last.", "conv_fuse.0.")
+
+
+@torch.no_grad()
+def add_noise(model, scale, gen):
+    """Gaussian noise of `scale` x std on the widened layers' weights."""
+    n = 0
+    for name, p in model.named_parameters():
+        if not name.startswith(WIDENED) or not name.endswith("weight") or p.dim() < 2:
+            continue
+        if "after_norm" in name or ".bn" in name:
+            continue
+        p.add_(torch.randn(p.shape, generator=gen) * (scale * float(p.std())))
+        n += 1
+    return n
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("ckpt")
+    ap.add_argument("-o", "--out", required=True)
+    ap.add_argument("--factor", type=int, default=2)
+    ap.add_argument("--noise", type=float, default=0.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--check", default=None, help="a benchmark dir: compare descriptors")
+    ap.add_argument("--n-check", type=int, default=16)
+    a = ap.parse_args()
+
+    ck = torch.load(a.ckpt)
+    cfg = BPTConfig(**ck["cfg"])
+    binary = bool(ck["binary"])
+    src = BPT(cfg, binary=binary)
+    flip = any(".parametrizations." in k for k in ck["model"])
+    if flip:
+        make_flip_equivariant(src)
+    src.load_state_dict(ck["model"])
+    plain = bake(src).eval()
+
+    wide = widen(plain, a.factor).eval()
+    wide_cfg = wide.cfg
+
+    if a.check:
+        from pnv_dataset import PNVDataset  # noqa: E402
+        ds = PNVDataset(a.check)
+        ents = ds.entries("test")
+        pick = np.linspace(0, len(ents) - 1, a.n_check).astype(int)
+        x = torch.from_numpy(np.stack([ds.load_submap(ents[i].path) for i in pick]))
+        with torch.no_grad():
+            d0, d1 = plain(x), wide(x)
+        err = float((d0 - d1).abs().max() / d0.abs().max())
+        print(f"widened (no noise): max |d_old - d_new| / max |d_old| = {err:.3e} "
+              f"over {len(pick)} clouds")
+    if a.noise:
+        gen = torch.Generator().manual_seed(a.seed)
+        n = add_noise(wide, a.noise, gen)
+        print(f"noise {a.noise} x std on {n} weight tensors")
+    if flip:
+        make_flip_equivariant(wide)  # projects the noise onto the twin structure
+    if a.check and a.noise:
+        wide.eval()
+        with torch.no_grad():
+            d2 = bake(wide).eval()(x)
+        err = float((d0 - d2).abs().max() / d0.abs().max())
+        cos = float(torch.nn.functional.cosine_similarity(d0, d2).mean())
+        print(f"with noise: max rel diff {err:.3e}, mean cosine {cos:.4f}")
+    n_par = sum(p.numel() for p in wide.parameters())
+    torch.save({"model": wide.state_dict(), "cfg": wide_cfg.to_dict(), "binary": binary,
+                "step": 0, "widened_from": os.path.abspath(a.ckpt), "factor": a.factor,
+                "noise": a.noise}, a.out)
+    print(f"wrote {a.out}: c2 {cfg.c2} -> {wide_cfg.c2}, c_qk {wide_cfg.c_qk}, "
+          f"{n_par} parameters")
+
+
+if __name__ == "__main__":
+    main()
