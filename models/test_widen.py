@@ -28,12 +28,13 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def _modules():
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        return None
+    """(bpt_torch, widen), or None without torch (test_ste's optional import)."""
     sys.path.insert(0, HERE)
-    import bpt_torch
+    from test_ste import _torch
+
+    bpt_torch = _torch()
+    if bpt_torch is None:
+        return None
     import widen
 
     return bpt_torch, widen
