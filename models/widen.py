@@ -7,7 +7,8 @@ its function: a warm start for a wider model (train.py --init-from).
 
 Every c2-wide feature x becomes [x; x] (new channel j is old channel
 j mod c2; with c2 even this keeps the twin pairs (2i, 2i+1) of
-``--flip-equivariant``). Layer by layer:
+``--flip-equivariant``). Described for ``--factor 2``; a factor F (a power
+of two) makes F copies and divides by F where 2 halves. Layer by layer:
 
 * a layer whose *output* is c2-wide gets its rows (and bias, BN parameters
   and running statistics) repeated;
@@ -57,7 +58,7 @@ def widen_state_dict(sd, cfg, f, col_scale=None):
     rep_rows = lambda t: t.repeat(f, *([1] * (t.dim() - 1)))  # noqa: E731
 
     def rep_cols(t, blocks=1):
-        # columns: `blocks` consecutive c2-wide blocks, each repeated f times, halved
+        # columns: `blocks` consecutive c2-wide blocks, each repeated f times, x col_scale
         parts = t.split(c2, dim=1)
         assert len(parts) == blocks, (t.shape, blocks)
         return torch.cat([p.repeat(1, f, *([1] * (t.dim() - 2))) for p in parts], dim=1) * col_scale
@@ -92,6 +93,10 @@ def widen(plain, factor, halve=True):
     """A new BPT (plain, no parametrizations) computing what ``plain`` does, with
     c2 multiplied by ``factor``. ``halve=False`` skips the column scaling (a
     wrong widening, for the test that this one is exact)."""
+    if factor < 2 or factor & (factor - 1):
+        # 1/factor must be exact in floating point for the binary layers'
+        # alpha and mean W to scale exactly
+        raise ValueError(f"widening factor {factor}: a power of two >= 2 is needed")
     cfg = plain.cfg
     wide_cfg = BPTConfig(**{**cfg.to_dict(), "c2": cfg.c2 * factor, "c_qk": cfg.c_qk})
     wide = BPT(wide_cfg, binary=plain.binary)
@@ -121,7 +126,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("ckpt")
     ap.add_argument("-o", "--out", required=True)
-    ap.add_argument("--factor", type=int, default=2)
+    ap.add_argument("--factor", type=int, default=2, help="a power of two")
     ap.add_argument("--noise", type=float, default=0.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--check", default=None, help="a benchmark dir: compare descriptors")
