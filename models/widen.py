@@ -48,12 +48,13 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 from bpt_torch import BPT, BPTConfig, bake, make_flip_equivariant  # noqa: E402
+from export import load_trained  # noqa: E402
 
 
-def widen_state_dict(sd, cfg, f, col_scale=None):
-    """The plain state dict of cfg widened by factor f in c2 (see module doc)."""
+def widen_state_dict(sd, cfg, f, col_scale):
+    """The plain state dict of cfg widened by factor f in c2, the columns that
+    read widened channels scaled by col_scale (1 / f: see module doc)."""
     c2 = cfg.c2
-    col_scale = 1.0 / f if col_scale is None else col_scale
     out = {}
     rep_rows = lambda t: t.repeat(f, *([1] * (t.dim() - 1)))  # noqa: E731
 
@@ -133,15 +134,9 @@ def main():
     ap.add_argument("--n-check", type=int, default=16)
     a = ap.parse_args()
 
-    ck = torch.load(a.ckpt)
-    cfg = BPTConfig(**ck["cfg"])
-    binary = bool(ck["binary"])
-    src = BPT(cfg, binary=binary)
+    plain, cfg, ck = load_trained(a.ckpt)
+    binary = plain.binary
     flip = any(".parametrizations." in k for k in ck["model"])
-    if flip:
-        make_flip_equivariant(src)
-    src.load_state_dict(ck["model"])
-    plain = bake(src).eval()
 
     wide = widen(plain, a.factor).eval()
     wide_cfg = wide.cfg
