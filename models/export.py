@@ -62,8 +62,14 @@ def has_twin_structure(sd):
     return bool(torch.equal(wf[:, _twin(wf.shape[1])], wf))
 
 
-def export(ckpt, out, bpt=None, precision=None, convert="target/release/bpt-convert"):
+def export(ckpt, out, bpt=None, precision=None, convert="target/release/bpt-convert",
+           s2_points=None):
     model, cfg, ck = load_trained(ckpt)
+    if s2_points:
+        # the weights do not depend on the grouping sizes (1x1 convs, attention
+        # and max-pool over any number of centroids): the same network, run
+        # with another number of stage-2 centroids
+        cfg = BPTConfig(**{**cfg.to_dict(), "s2_points": s2_points})
     sd = export_state_dict(model)
     meta = {"bpt_config": json.dumps(cfg.to_dict()), "trained_binary": str(bool(ck["binary"])),
             "train_step": str(ck.get("step")),
@@ -123,6 +129,8 @@ def main(argv=None):
     ap.add_argument("--precision", choices=("binary", "fp"), default=None,
                     help="blob precision (default: how the checkpoint was trained)")
     ap.add_argument("--convert", default="target/release/bpt-convert")
+    ap.add_argument("--s2-points", type=int, default=None,
+                    help="export for this many stage-2 centroids instead of the trained number")
     a = ap.parse_args(argv)
     if a.runtime_recall:
         print(json.dumps({"blob": a.runtime_recall, **runtime_recall(a.runtime_recall, a.bench,
@@ -130,7 +138,7 @@ def main(argv=None):
         return 0
     if not a.ckpt or not a.out:
         ap.error("ckpt and -o are required")
-    export(a.ckpt, a.out, a.bpt, a.precision, a.convert)
+    export(a.ckpt, a.out, a.bpt, a.precision, a.convert, a.s2_points)
     return 0
 
 

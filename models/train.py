@@ -47,6 +47,8 @@ from bpt_torch import (BPT, BPTConfig, bake, geometry, load_exported,  # noqa: E
                        is_flip_equivariant, make_flip_equivariant, symmetrize_bn_stats)
 from pnv_dataset import PNVDataset, evaluate_recall  # noqa: E402
 
+# the grouping sizes: they set the geometry (FPS/kNN), not the weights' shapes
+GEO_KEYS = ("s1_points", "s1_k", "s2_points", "s2_k")
 
 def log(fh, msg):
     line = f"[{dt.datetime.utcnow().strftime('%H:%M:%S')}] {msg}"
@@ -344,8 +346,14 @@ def main(argv=None):
     model = BPT(cfg, binary=binary)
     if a.init_from:
         ck0 = torch.load(a.init_from)
-        if ck0["cfg"] != cfg.to_dict():
+        # the grouping sizes may differ (the weights do not depend on them:
+        # a warm start with more or fewer centroids); everything else may not
+        same = {k: v for k, v in ck0["cfg"].items() if k not in GEO_KEYS}
+        if same != {k: v for k, v in cfg.to_dict().items() if k not in GEO_KEYS}:
             raise SystemExit(f"--init-from {a.init_from}: configuration differs")
+        if any(ck0["cfg"][k] != getattr(cfg, k) for k in GEO_KEYS):
+            log(fh, "--init-from: grouping " + ", ".join(
+                f"{k} {ck0['cfg'][k]} -> {getattr(cfg, k)}" for k in GEO_KEYS))
         sd0 = ck0["model"]
         if any(".parametrizations." in k for k in sd0):
             # a flip-equivariant checkpoint (a warm restart with a new lr
@@ -385,8 +393,7 @@ def main(argv=None):
             p_.requires_grad_(False)
         # the teacher reads the student's geometry (FPS/kNN indices), so the
         # grouping sizes must agree; its widths may differ (a wider student)
-        geo_keys = ("s1_points", "s1_k", "s2_points", "s2_k")
-        if any(getattr(teacher.cfg, k) != getattr(cfg, k) for k in geo_keys):
+        if any(getattr(teacher.cfg, k) != getattr(cfg, k) for k in GEO_KEYS):
             raise SystemExit(f"--distill {a.distill}: grouping configuration differs")
         log(fh, f"teacher {a.distill} (binary={teacher.binary}), weight {a.distill_weight}")
     n_par = sum(p.numel() for p in model.parameters())
