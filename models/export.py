@@ -9,7 +9,9 @@ is dropped: it is ``q_conv``; ``num_batches_tracked`` is dropped) and, in its
 metadata, the configuration (``bpt_config``, JSON) with the geometry options
 the converter needs. With ``--bpt`` the file is converted with bpt-convert,
 passing those options (``--s1-points ... --s2-k``, ``--fuse-slope``,
-``--act-threshold``) and ``--precision``.
+``--act-threshold``) and ``--precision``. ``--s2-points N`` exports the same
+weights for N second-stage centroids instead of the trained number (the
+weights do not depend on it; v7 is v6 exported with ``--s2-points 128``).
 
     python3 models/export.py --runtime-recall models/default.bpt --bench /tmp/bench
 

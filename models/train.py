@@ -50,6 +50,7 @@ from pnv_dataset import PNVDataset, evaluate_recall  # noqa: E402
 # the grouping sizes: they set the geometry (FPS/kNN), not the weights' shapes
 GEO_KEYS = ("s1_points", "s1_k", "s2_points", "s2_k")
 
+
 def log(fh, msg):
     line = f"[{dt.datetime.utcnow().strftime('%H:%M:%S')}] {msg}"
     print(line, flush=True)
@@ -351,9 +352,10 @@ def main(argv=None):
         same = {k: v for k, v in ck0["cfg"].items() if k not in GEO_KEYS}
         if same != {k: v for k, v in cfg.to_dict().items() if k not in GEO_KEYS}:
             raise SystemExit(f"--init-from {a.init_from}: configuration differs")
-        if any(ck0["cfg"][k] != getattr(cfg, k) for k in GEO_KEYS):
+        regrouped = [k for k in GEO_KEYS if ck0["cfg"][k] != getattr(cfg, k)]
+        if regrouped:
             log(fh, "--init-from: grouping " + ", ".join(
-                f"{k} {ck0['cfg'][k]} -> {getattr(cfg, k)}" for k in GEO_KEYS))
+                f"{k} {ck0['cfg'][k]} -> {getattr(cfg, k)}" for k in regrouped))
         sd0 = ck0["model"]
         if any(".parametrizations." in k for k in sd0):
             # a flip-equivariant checkpoint (a warm restart with a new lr
