@@ -4,7 +4,7 @@ by float-rounding-sized noise and see whether PyTorch's own descriptor jumps
 to the runtime's.
 
     python3 models/tie_probe.py CKPT.pt BLOB.bpt CLOUD.bin [CLOUD.bin ...] \
-        [--eps 1e-7 1e-6] [--trials 6] [--convert target/release/bpt-convert]
+        [--eps 1e-7 1e-6] [--trials 6] [--convert BPT_CONVERT]
 
 For each cloud and each eps it prints the relative L2 change of PyTorch's
 eval-mode descriptor of ``cloud * (1 + eps N(0, 1))`` against the
@@ -32,12 +32,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 from export import load_trained  # noqa: E402
-
-
-def load_cloud(path):
-    """A benchmark submap (float64 xyz, PointNetVLAD layout) or a .npy cloud."""
-    a = np.load(path) if path.endswith(".npy") else np.fromfile(path, dtype="<f8").reshape(-1, 3)
-    return a.astype(np.float32)
+from test_parity import find_convert, load_points  # noqa: E402
 
 
 def rel(a, b):
@@ -52,14 +47,15 @@ def main(argv=None):
     ap.add_argument("--eps", type=float, nargs="+", default=[1e-7, 1e-6])
     ap.add_argument("--trials", type=int, default=6)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--convert", default="target/release/bpt-convert")
+    ap.add_argument("--convert", default=None, help="default: as test_parity.py")
     a = ap.parse_args(argv)
 
     model, _, _ = load_trained(a.ckpt)
-    x = torch.from_numpy(np.stack([load_cloud(p) for p in a.clouds])).float()
-    out = subprocess.run([a.convert, "describe", a.blob] + a.clouds + ["--json"],
+    x = torch.from_numpy(np.stack([load_points(p) for p in a.clouds]))
+    out = subprocess.run([find_convert(a.convert), "describe", a.blob] + a.clouds + ["--json"],
                          check=True, capture_output=True, text=True).stdout
-    rt = torch.tensor([json.loads(line)["descriptor"] for line in out.splitlines() if line.strip()])
+    by_cloud = {r["cloud"]: r["descriptor"] for r in map(json.loads, filter(str.strip, out.splitlines()))}
+    rt = torch.tensor([by_cloud[p] for p in a.clouds])
     gen = torch.Generator().manual_seed(a.seed)
     with torch.no_grad():
         d0 = model(x)

@@ -352,10 +352,10 @@ def main(argv=None):
         same = {k: v for k, v in ck0["cfg"].items() if k not in GEO_KEYS}
         if same != {k: v for k, v in cfg.to_dict().items() if k not in GEO_KEYS}:
             raise SystemExit(f"--init-from {a.init_from}: configuration differs")
-        regrouped = [k for k in GEO_KEYS if ck0["cfg"][k] != getattr(cfg, k)]
+        regrouped = [k for k in GEO_KEYS if ck0["cfg"].get(k) != getattr(cfg, k)]
         if regrouped:
             log(fh, "--init-from: grouping " + ", ".join(
-                f"{k} {ck0['cfg'][k]} -> {getattr(cfg, k)}" for k in regrouped))
+                f"{k} {ck0['cfg'].get(k)} -> {getattr(cfg, k)}" for k in regrouped))
         sd0 = ck0["model"]
         if any(".parametrizations." in k for k in sd0):
             # a flip-equivariant checkpoint (a warm restart with a new lr
