@@ -2,6 +2,7 @@
 """Parity: PyTorch eval-mode descriptors == the Rust runtime's (bpt-convert describe).
 
     python3 models/test_parity.py [--bench /tmp/bench --n-bench 6] [--convert PATH]
+        [--pair CANDIDATE.safetensors CANDIDATE.bpt binary]
     pytest models/test_parity.py
 
 For the committed models (``models/default.safetensors`` -> ``models/default.bpt``,
@@ -11,6 +12,8 @@ must equal ``bpt-convert describe BLOB CLOUD --json`` within 1e-3 relative L2.
 The clouds are ``tests/fixtures/clouds/*.npy`` with at least ``s1_points``
 points, plus (``--bench``) a few PointNetVLAD ``.bin`` submaps of a benchmark.
 The geometry options are read from the safetensors metadata (``bpt_config``).
+``--pair`` checks another safetensors/blob pair instead (a candidate, before
+it is copied over the committed model).
 
 Without torch the test is skipped (exit 0 with a message): CI does not need
 torch. bpt-convert is ``$BPT_CONVERT``, ``--convert``, or
@@ -49,8 +52,10 @@ def load_points(path):
     return np.fromfile(path, dtype="<f8").reshape(-1, 3).astype(np.float32)
 
 
-def run_parity(convert=None, bench=None, n_bench=6, verbose=True):
-    """Returns (n_checked, failures, worst)."""
+def run_parity(convert=None, bench=None, n_bench=6, verbose=True, models=None):
+    """Returns (n_checked, failures, worst). ``models``: (safetensors, blob,
+    precision) triples, paths relative to ``models/`` or absolute; default
+    the committed pair."""
     import torch
 
     sys.path.insert(0, HERE)
@@ -59,7 +64,7 @@ def run_parity(convert=None, bench=None, n_bench=6, verbose=True):
     torch.set_num_threads(min(2, os.cpu_count() or 1))
     convert = find_convert(convert)
     checked, failures, worst = 0, [], 0.0
-    for st_name, blob_name, precision in MODELS:
+    for st_name, blob_name, precision in models or MODELS:
         st = os.path.join(HERE, st_name)
         blob = os.path.join(HERE, blob_name)
         for p in (st, blob):
@@ -117,13 +122,20 @@ def main(argv=None):
     ap.add_argument("--convert", default=None, help="bpt-convert binary")
     ap.add_argument("--bench", default=None, help="benchmark root: also check a few .bin submaps")
     ap.add_argument("--n-bench", type=int, default=6)
+    ap.add_argument("--pair", nargs=3, action="append", metavar=("SAFETENSORS", "BLOB", "PRECISION"),
+                    help="check this pair instead of the committed ones (a candidate before "
+                         "it ships); PRECISION is binary or fp; repeatable")
     a = ap.parse_args(argv)
+    for _, _, prec in a.pair or []:
+        if prec not in ("binary", "fp"):
+            ap.error(f"--pair: precision {prec!r} is not binary or fp")
     try:
         import torch  # noqa: F401
     except ImportError:
         print("test_parity: torch is not installed; skipped")
         return 0
-    checked, failures, worst = run_parity(a.convert, a.bench, a.n_bench)
+    checked, failures, worst = run_parity(a.convert, a.bench, a.n_bench,
+                                          models=[tuple(x) for x in a.pair] if a.pair else None)
     print(f"{checked} descriptors checked, worst relative L2 {worst:.2e} (bound {TOL})")
     if failures or not checked:
         print("\n".join(failures) or "nothing checked", file=sys.stderr)
