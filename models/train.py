@@ -14,7 +14,8 @@ half of the negatives are hard negatives (nearest in descriptor space among a
 random candidate set, from a cache of training descriptors refreshed at each
 evaluation), as PointNetVLAD does; the other half stay random.
 
-Every --eval-every steps (and at the end) the test split is evaluated with the
+Every --eval-every steps (and at the end) the test split (of --eval-data if
+given, a validation town, else of --data) is evaluated with the
 PointNetVLAD protocol (pnv_dataset.evaluate_recall: each test run a database,
 queries from the others, positive within 25 m) in eval mode, and the best
 checkpoint by recall@1% (then recall@1) is kept as OUT/best.pt. The run stops
@@ -62,18 +63,28 @@ def log(fh, msg):
 class Data:
     """All clouds of the train and test split in memory, with cached geometry."""
 
-    def __init__(self, root, cfg, cache_dir, fh=None):
+    def __init__(self, root, cfg, cache_dir, fh=None, eval_root=None):
+        """``eval_root``: evaluate on that benchmark's test split (a
+        validation town) instead of ``root``'s."""
         self.ds = PNVDataset(root)
+        eval_ds = PNVDataset(eval_root) if eval_root else self.ds
         self.train_ents, self.tq = self.ds.training_tuples()
-        self.test_ents = self.ds.entries("test")
-        self.test_runs = self.ds.runs("test")
-        ents = self.train_ents + self.test_ents
-        paths = [e.path for e in ents]
+        self.test_ents = eval_ds.entries("test")
+        self.test_runs = eval_ds.runs("test")
+        paths = [e.path for e in self.train_ents]
+        if eval_root:
+            paths += [os.path.join(os.path.abspath(eval_root), e.path) for e in self.test_ents]
+        else:
+            paths += [e.path for e in self.test_ents]
         self.n_train = len(self.train_ents)
         key = f"s1_{cfg.s1_points}_{cfg.s1_k}_s2_{cfg.s2_points}_{cfg.s2_k}"
+        if eval_root:
+            key += "_eval_" + os.path.basename(os.path.abspath(eval_root))
         cache = os.path.join(cache_dir, f"geo_{key}.pt")
         t0 = time.time()
-        self.xyz = torch.from_numpy(np.stack([self.ds.load_submap(p) for p in paths]))
+        self.xyz = torch.from_numpy(np.stack(
+            [self.ds.load_submap(e.path) for e in self.train_ents]
+            + [eval_ds.load_submap(e.path) for e in self.test_ents]))
         log(fh, f"loaded {len(paths)} clouds ({self.n_train} train, {len(self.test_ents)} test) "
                 f"in {time.time() - t0:.1f} s")
         if os.path.exists(cache):
@@ -290,6 +301,10 @@ def main(argv=None):
     ap.add_argument("--margin2", type=float, default=0.2)
     ap.add_argument("--hard-frac", type=float, default=0.5)
     ap.add_argument("--eval-every", type=int, default=500)
+    ap.add_argument("--eval-data", default=None,
+                    help="evaluate on this benchmark's test split (a validation town, "
+                         "benchmark.py --seed N) instead of --data's, which keeps the test "
+                         "split out of best.pt and of the printed evaluations")
     ap.add_argument("--deadline", default=None, help="UTC HH:MM: stop (and evaluate) by then")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
@@ -341,7 +356,7 @@ def main(argv=None):
     binary = bool(a.binary)
     log(fh, f"args {json.dumps(vars(a))}")
     log(fh, f"config {json.dumps(cfg.to_dict())} binary={binary}")
-    data = Data(a.data, cfg, os.path.dirname(os.path.abspath(a.out)), fh)
+    data = Data(a.data, cfg, os.path.dirname(os.path.abspath(a.out)), fh, a.eval_data)
     log(fh, f"{len(data.usable)} usable training queries of {data.n_train}")
 
     model = BPT(cfg, binary=binary)

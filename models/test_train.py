@@ -1,0 +1,76 @@
+#!/usr/bin/env python3
+"""Smoke test of the training loop (models/train.py) on two tiny benchmarks.
+
+    python3 models/test_train.py
+    pytest models/test_train.py
+
+Writes two ``benchmark.py --small`` towns (the default seed and ``--seed 7``)
+into a temporary directory and runs ``train.py --binary`` for 2 steps on the
+first: once evaluating on its own test split, once with ``--eval-data`` on the
+second town's. Checks that both runs finish, write ``best.pt``, and that the
+second one evaluated exactly the second town's test submaps (its log's test
+count equals ``PNVDataset(town2).entries('test')``), so a validation town,
+not the training data's test split, decides ``best.pt``.
+
+Without torch the test is skipped (exit 0 with a message), like test_parity.py.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import tempfile
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def run_smoke():
+    sys.path.insert(0, HERE)
+    from pnv_dataset import PNVDataset
+
+    with tempfile.TemporaryDirectory() as tmp:
+        towns = [os.path.join(tmp, "t1"), os.path.join(tmp, "t2")]
+        for town, seed in zip(towns, ([], ["--seed", "7"])):
+            subprocess.run([sys.executable, os.path.join(HERE, "benchmark.py"), "--out", town,
+                            "--small"] + seed, check=True, capture_output=True)
+        n_test = [len(PNVDataset(t).entries("test")) for t in towns]
+        assert n_test[0] != n_test[1], f"the two towns should differ: {n_test}"
+        for i, extra in enumerate(([], ["--eval-data", towns[1]])):
+            out = os.path.join(tmp, f"run{i}", "r")
+            subprocess.run([sys.executable, os.path.join(HERE, "train.py"), "--data", towns[0],
+                            "--out", out, "--binary", "--s1-points", "64", "--s2-points", "32",
+                            "--batch-mode", "tuple", "--max-steps", "2", "--eval-every", "2",
+                            "--threads", "2"] + extra, check=True, capture_output=True)
+            log = open(os.path.join(out, "train.log")).read()
+            m = re.search(r"loaded \d+ clouds \((\d+) train, (\d+) test\)", log)
+            assert m, "train.log has no 'loaded' line"
+            want = n_test[1] if extra else n_test[0]
+            assert int(m.group(2)) == want, f"run {i}: {m.group(2)} test clouds, want {want}"
+            assert "done:" in log and os.path.exists(os.path.join(out, "best.pt")), f"run {i}"
+        return n_test
+
+
+def test_train_smoke():
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        import pytest
+        pytest.skip("torch is not installed")
+    run_smoke()
+
+
+def main():
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        print("test_train: torch is not installed; skipped")
+        return 0
+    n = run_smoke()
+    print(f"test_train: ok (2 steps each; test clouds {n[0]} own, {n[1]} with --eval-data)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
