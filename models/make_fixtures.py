@@ -17,12 +17,15 @@ bits in every block on every cloud, descriptors of different clouds differ.
 Every golden is computed from the checkpoint file as written (so f16 / bf16 /
 f64 rounding is part of it) with models/reference.py, and every cloud is run
 a second time with other float32 reduction orders: binary goldens must come
-out with the same bits (no bit within rounding of its threshold).
+out with the same bits (no bit within rounding of its threshold). On x86-64
+the script pins NumPy and OpenBLAS to their baseline code paths (below), so
+that ``--check`` gives the same bytes on any x86-64 CPU.
 """
 
 import argparse
 import json
 import os
+import platform
 import shutil
 import struct
 import sys
@@ -30,7 +33,17 @@ import tempfile
 import threading
 import time
 
-import numpy as np
+# The float results (calibration sums, softmax, matmul) must not depend on the
+# CPU: NumPy dispatches AVX2 / AVX-512 variants of its loops and OpenBLAS picks
+# kernels per CPU, and their roundings differ (an AVX-512 Xeon and an AVX2 EPYC
+# wrote different bytes). Pin both to the x86-64-v2 baseline before NumPy loads,
+# so that the same fixtures come out on every x86-64 machine.
+if platform.machine().lower() in ("x86_64", "amd64"):
+    os.environ["NPY_DISABLE_CPU_FEATURES"] = "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"
+    os.environ["OPENBLAS_CORETYPE"] = "Nehalem"
+os.environ["OPENBLAS_NUM_THREADS"] = "1"
+
+import numpy as np  # noqa: E402
 from safetensors.numpy import save_file
 
 HERE = os.path.dirname(os.path.abspath(__file__))
