@@ -10,7 +10,9 @@ first: once evaluating on its own test split, once with ``--eval-data`` on the
 second town's. Checks that both runs finish, write ``best.pt``, and that the
 second one evaluated exactly the second town's test submaps (its log's test
 count equals ``PNVDataset(town2).entries('test')``), so a validation town,
-not the training data's test split, decides ``best.pt``.
+not the training data's test split, decides ``best.pt``. Then a run with
+``--init-from models/default.safetensors`` and no step must write the shipped
+model's tensors unchanged into ``best.pt``.
 
 Without torch the test is skipped (exit 0 with a message), like test_parity.py.
 """
@@ -49,6 +51,20 @@ def run_smoke():
             want = n_test[1] if extra else n_test[0]
             assert int(m.group(2)) == want, f"run {i}: {m.group(2)} test clouds, want {want}"
             assert "done:" in log and os.path.exists(os.path.join(out, "best.pt")), f"run {i}"
+        # --init-from an exported .safetensors (the shipped model), no step:
+        # best.pt must hold its tensors exactly
+        import torch
+        from safetensors.torch import load_file
+        st = os.path.join(HERE, "default.safetensors")
+        out = os.path.join(tmp, "init", "r")
+        subprocess.run([sys.executable, os.path.join(HERE, "train.py"), "--data", towns[0],
+                        "--out", out, "--binary", "--init-from", st, "--c2", "256", "--c-qk", "32",
+                        "--s1-points", "64", "--s2-points", "32", "--flip-equivariant",
+                        "--batch-mode", "tuple", "--epochs", "0", "--threads", "2"],
+                       check=True, capture_output=True)
+        got, want = torch.load(os.path.join(out, "best.pt"))["model"], load_file(st)
+        bad = [k for k in want if not torch.equal(got[k].float(), want[k].float())]
+        assert not bad, f"--init-from {st}: {len(bad)} tensors differ, e.g. {bad[0]}"
         return n_test
 
 

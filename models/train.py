@@ -71,20 +71,17 @@ class Data:
         self.train_ents, self.tq = self.ds.training_tuples()
         self.test_ents = eval_ds.entries("test")
         self.test_runs = eval_ds.runs("test")
-        paths = [e.path for e in self.train_ents]
-        if eval_root:
-            paths += [os.path.join(os.path.abspath(eval_root), e.path) for e in self.test_ents]
-        else:
-            paths += [e.path for e in self.test_ents]
+        # an absolute path loads from any root (os.path.join keeps it)
+        paths = [e.path for e in self.train_ents] + [
+            os.path.join(os.path.abspath(eval_root), e.path) if eval_root else e.path
+            for e in self.test_ents]
         self.n_train = len(self.train_ents)
         key = f"s1_{cfg.s1_points}_{cfg.s1_k}_s2_{cfg.s2_points}_{cfg.s2_k}"
         if eval_root:
             key += "_eval_" + os.path.basename(os.path.abspath(eval_root))
         cache = os.path.join(cache_dir, f"geo_{key}.pt")
         t0 = time.time()
-        self.xyz = torch.from_numpy(np.stack(
-            [self.ds.load_submap(e.path) for e in self.train_ents]
-            + [eval_ds.load_submap(e.path) for e in self.test_ents]))
+        self.xyz = torch.from_numpy(np.stack([self.ds.load_submap(p) for p in paths]))
         log(fh, f"loaded {len(paths)} clouds ({self.n_train} train, {len(self.test_ents)} test) "
                 f"in {time.time() - t0:.1f} s")
         if os.path.exists(cache):
@@ -324,7 +321,7 @@ def main(argv=None):
                     help="twin-channel weight structure: descriptor invariant to a 180 degree yaw "
                          "(bpt_torch.make_flip_equivariant; the network is still MODEL.md's)")
     ap.add_argument("--init-from", default=None,
-                    help="best.pt / last.pt whose weights start this run with a fresh optimiser and "
+                    help="best.pt / last.pt (or an exported .safetensors) whose weights start this run with a fresh optimiser and "
                          "schedule (e.g. the FP model for a binary run, or a warm restart)")
     ap.add_argument("--init-prefixes", default=None,
                     help="with --init-from: only tensors whose names start with one of these "
@@ -361,7 +358,13 @@ def main(argv=None):
 
     model = BPT(cfg, binary=binary)
     if a.init_from:
-        ck0 = torch.load(a.init_from)
+        if a.init_from.endswith(".safetensors"):
+            # an exported model (export.py), e.g. the shipped one: its tensors
+            # and configuration, as a checkpoint without optimiser state
+            m0 = load_exported(a.init_from)
+            ck0 = {"model": m0.state_dict(), "cfg": m0.cfg.to_dict(), "binary": m0.binary}
+        else:
+            ck0 = torch.load(a.init_from)
         # the grouping sizes may differ (the weights do not depend on them:
         # a warm start with more or fewer centroids); everything else may not
         same = {k: v for k, v in ck0["cfg"].items() if k not in GEO_KEYS}
