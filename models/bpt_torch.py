@@ -35,6 +35,7 @@ Geometry (FPS/kNN indices) has no gradient and depends only on the cloud, so
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Optional
 
 import torch
 import torch.nn as nn
@@ -65,10 +66,18 @@ class BPTConfig:
     d_out: int = 256  # 0 -> no head (d_out = c_fuse)
     fuse_slope: float = 0.2
     act_threshold: float = 0.5
+    # threshold of H(A) on the column-normalised attention map; None: act_threshold
+    # (docs/MODEL-READING.md: the blob header's act_threshold is the attention's,
+    # every binary layer keeps its own)
+    attn_threshold: Optional[float] = None
 
     def __post_init__(self):
         if not self.c_qk:
             self.c_qk = self.c2 // 4
+
+    @property
+    def attention_threshold(self):
+        return float(self.act_threshold if self.attn_threshold is None else self.attn_threshold)
 
     @property
     def has_head(self):
@@ -82,7 +91,9 @@ class BPTConfig:
         return ["--s1-points", str(self.s1_points), "--s1-k", str(self.s1_k),
                 "--s2-points", str(self.s2_points), "--s2-k", str(self.s2_k),
                 "--fuse-slope", repr(float(self.fuse_slope)),
-                "--act-threshold", repr(float(self.act_threshold))]
+                "--act-threshold", repr(float(self.act_threshold))] + (
+                    [] if self.attn_threshold is None
+                    else ["--attn-threshold", repr(float(self.attn_threshold))])
 
 
 # ---------------------------------------------------------------- geometry
@@ -303,7 +314,7 @@ class SA(nn.Module):
         self.trans_conv = nn.Conv1d(c2, c2, 1)
         self.after_norm = nn.BatchNorm1d(c2)
 
-    def forward(self, x, binary, thr):
+    def forward(self, x, binary, thr, attn_thr):
         tr = self.training
         if binary:
             q = binary_linear(x, self.q_conv, "h", thr, tr)
@@ -322,7 +333,7 @@ class SA(nn.Module):
         if binary:
             beta_a = mean_abs(a, (1, 2), not tr)
             beta_v = mean_abs(v, (1, 2), not tr)
-            ha = attention_step(s, col, a, thr)
+            ha = attention_step(s, col, a, attn_thr)
             vs = bin_sign(v)
             r = (beta_v * beta_a) * torch.matmul(ha.transpose(1, 2), vs)
             t = binary_linear(x - r, self.trans_conv, "sign", thr, tr)
@@ -345,7 +356,7 @@ class PtLast(nn.Module):
             self.add_module(f"sa{i}", SA(c2, cfg.c_qk))
         self.n_sa = cfg.n_sa
 
-    def forward(self, f1, binary, thr):
+    def forward(self, f1, binary, thr, attn_thr):
         tr = self.training
         if binary:
             x = F.relu(_bn(binary_linear(f1, self.conv1, "h", thr, tr), self.bn1, tr))
@@ -355,7 +366,7 @@ class PtLast(nn.Module):
             x = F.relu(_bn(_lin(x, self.conv2), self.bn2, tr))
         outs = []
         for i in range(1, self.n_sa + 1):
-            x = getattr(self, f"sa{i}")(x, binary, thr)
+            x = getattr(self, f"sa{i}")(x, binary, thr, attn_thr)
             outs.append(x)
         return outs
 
@@ -401,7 +412,7 @@ class BPT(nn.Module):
         g = self.gather_local_0(f_j, f[:, M1 * K1:])
         n2, c2 = geo["n2"], geo["c2"]
         f1 = self.gather_local_1(g[ar[:, None, None], n2], g[ar[:, None], c2])
-        outs = self.pt_last(f1, self.binary, thr)
+        outs = self.pt_last(f1, self.binary, thr, cfg.attention_threshold)
         z = torch.cat(outs + [f1], dim=-1)
         if self.binary:
             y = binary_linear(z, self.conv_fuse[0], "h", thr, tr)
@@ -576,7 +587,7 @@ def load_exported(path, binary=None):
         meta = fh.metadata() or {}
     cfg = json.loads(meta["bpt_config"]) if "bpt_config" in meta else {}
     geo = {k: cfg[k] for k in ("s1_points", "s1_k", "s2_points", "s2_k", "fuse_slope",
-                               "act_threshold") if k in cfg}
+                               "act_threshold", "attn_threshold") if k in cfg}
     if binary is None:
         binary = meta.get("trained_binary", "True") == "True"
     sd = {k: v.float() for k, v in load_file(path).items()}

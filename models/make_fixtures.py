@@ -531,27 +531,34 @@ def main():
             ("small", SMALL, "binary"), ("small", SMALL, "fp"),
             ("small_bf16", SMALL, "binary"), ("small_f64", SMALL, "binary"),
             ("small_fp", SMALL, "fp")]
+    # the same small checkpoint with H(A) at 0.1 on the attention map (its own
+    # threshold, docs/MODEL-READING.md item 5): up to ten tokens per column
+    small_attn = dict(SMALL, opts=dict(SMALL["opts"], attn_threshold=0.1))
+    jobs = [(ck_, c, p_, p_) for ck_, c, p_ in jobs] + [
+        ("small", small_attn, "binary", "binary_attn0.1")]
     problems, results = [], {}
-    for ckpt, c, prec in jobs:
+    for ckpt, c, prec, tag in jobs:
         t1 = time.time()
         group = clouds["default" if ckpt == "default" else "small"]
         lines, runs, unstable = run_golden(os.path.join(ck, f"{ckpt}.safetensors"),
                                            c["opts"], group, prec)
-        results[(ckpt, prec)] = lines
-        with open(os.path.join(out, "golden", f"{ckpt}.{prec}.jsonl"), "w") as fh:
+        results[(ckpt, tag)] = lines
+        with open(os.path.join(out, "golden", f"{ckpt}.{tag}.jsonl"), "w") as fh:
             fh.write("\n".join(lines) + "\n")
-        print(f"\n{ckpt}.{prec}: {len(lines)} clouds in {time.time() - t1:.1f} s"
+        print(f"\n{ckpt}.{tag}: {len(lines)} clouds in {time.time() - t1:.1f} s"
               + " (each run twice)")
         if prec == "binary":
-            problems += health(f"{ckpt}.{prec}", runs)
+            problems += health(f"{ckpt}.{tag}", runs)
             print("  other-rounding rerun: bits identical on all clouds" if not unstable
                   else f"  other-rounding rerun: BITS DIFFER {unstable}")
             problems += [f"{ckpt}: bits not robust on {u[0]}: {u[1]}" for u in unstable]
         else:
-            problems += fp_health(f"{ckpt}.{prec}", runs, strict=(ckpt == "small_fp"))
+            problems += fp_health(f"{ckpt}.{tag}", runs, strict=(ckpt == "small_fp"))
         print("  max |d - d_other_rounding| / max |d|: "
               + " ".join(f"{t[2]:.1e}" for t in runs.values()))
-        problems += distinct(f"{ckpt}.{prec}", runs)
+        problems += distinct(f"{ckpt}.{tag}", runs)
+    if results[("small", "binary")] == results[("small", "binary_attn0.1")]:
+        problems.append("small: the attention threshold 0.1 changes no descriptor")
     if results[("small", "binary")] != results[("small_f64", "binary")]:
         problems.append("small_f64 golden differs from small (f64 -> f32 rounding?)")
 

@@ -23,7 +23,9 @@ Fixed readings of the contract (the Rust runtime follows the same):
   float32 values and cast to float32; ``W_b = sign(W - mu_W)`` is evaluated in
   float64;
 * ``sign(x) = +1 if x >= 0 else -1`` (so ``-0.0 -> +1``),
-  ``H(x) = 1 if x >= act_threshold else 0``;
+  ``H(x) = 1 if x >= act_threshold else 0``; the attention map's ``H(A)``
+  uses ``attn_threshold`` (default: ``act_threshold``; docs/MODEL-READING.md,
+  item 5);
 * a binary linear is ``Y = ((alpha * beta) * int) + b`` in float32;
 * BN is ``((gamma * (x - mean)) / sqrt(var + 1e-5)) + beta`` in float32;
 * softmax is per row of E, float32, with the row max subtracted; the column
@@ -34,7 +36,7 @@ CLI::
 
     python3 models/reference.py CKPT CLOUD.npy... [--precision binary|fp]
         [--s1-points 512] [--s1-k 32] [--s2-points 256] [--s2-k 32]
-        [--fuse-slope 0.2] [--act-threshold 0.5] [--json] [--trace]
+        [--fuse-slope 0.2] [--act-threshold 0.5] [--attn-threshold T] [--json] [--trace]
 
 ``--trace`` writes one JSON object per pipeline stage to stderr (sums, set-bit
 counts of every binarized activation, the beta values, integer dot-product
@@ -129,7 +131,7 @@ def _qk_weight(sd, i):
 
 
 def config_from_checkpoint(sd, s1_points=512, s1_k=32, s2_points=256, s2_k=32,
-                           fuse_slope=0.2, act_threshold=0.5):
+                           fuse_slope=0.2, act_threshold=0.5, attn_threshold=None):
     """Read the configuration off the tensor shapes and check every tensor.
 
     Raises ValueError naming a missing or misshaped tensor; warns (stderr)
@@ -222,7 +224,9 @@ def config_from_checkpoint(sd, s1_points=512, s1_k=32, s2_points=256, s2_k=32,
     return dict(c_emb=c_emb, c1=c1, c2=c2, n_sa=n_sa, c_qk=c_qk, c_fuse=c_fuse,
                 d_out=d_out, has_head=has_head,
                 s1_points=s1_points, s1_k=s1_k, s2_points=s2_points, s2_k=s2_k,
-                fuse_slope=float(fuse_slope), act_threshold=float(act_threshold))
+                fuse_slope=float(fuse_slope), act_threshold=float(act_threshold),
+                attn_threshold=float(act_threshold if attn_threshold is None
+                                     else attn_threshold))
 
 
 # ---------------------------------------------------------------- geometry
@@ -436,6 +440,7 @@ def offset_attention(sd, cfg, i, x, precision, ar, trace, hook):
     """SA_i of MODEL.md; returns x + T."""
     p = f"pt_last.sa{i}"
     thr = F32(cfg["act_threshold"])
+    thr_a = F32(cfg.get("attn_threshold", cfg["act_threshold"]))
     if hook is not None:
         hook(f"{p}.q_conv", x)
     w_q = _qk_weight(sd, i)
@@ -451,7 +456,7 @@ def offset_attention(sd, cfg, i, x, precision, ar, trace, hook):
         s = softmax_rows(e, ar)
         a, col = column_normalise(s, ar)
         beta_a = mean_abs(a)
-        h_a = attention_bits(s, col, thr)
+        h_a = attention_bits(s, col, thr_a)
         beta_v = mean_abs(v)
         v_s = sign(v)
         r_int = h_a.T @ v_s  # R[j][c] = sum_i sign(V[i][c]) H(A[i][j]), exact
@@ -462,7 +467,7 @@ def offset_attention(sd, cfg, i, x, precision, ar, trace, hook):
               s_diag_mean=float(np.mean(np.diag(s).astype(F64))),
               a_max=float(a.max()), a_ones=int(np.count_nonzero(h_a)),
               a_cols_with_one=int(np.count_nonzero(h_a.sum(axis=0))),
-              a_margin=_margin(a, thr), beta_a=beta_a, beta_v=beta_v,
+              a_margin=_margin(a, thr_a), beta_a=beta_a, beta_v=beta_v,
               v_pos=int(np.count_nonzero(v >= 0)), v_total=int(v.size),
               v_margin=_margin(v, 0.0),
               r_int_sum=int(r_int.sum()), r_int_abs_sum=int(np.abs(r_int).sum()))
@@ -568,13 +573,16 @@ def main(argv=None):
     ap.add_argument("--s2-k", type=int, default=32)
     ap.add_argument("--fuse-slope", type=float, default=0.2)
     ap.add_argument("--act-threshold", type=float, default=0.5)
+    ap.add_argument("--attn-threshold", type=float, default=None,
+                    help="H(A) of the attention map (default: --act-threshold)")
     ap.add_argument("--json", action="store_true", help="one JSON line per cloud")
     ap.add_argument("--trace", action="store_true", help="per-stage summaries on stderr")
     args = ap.parse_args(argv)
 
     sd = load_checkpoint(args.ckpt)
     cfg = config_from_checkpoint(sd, args.s1_points, args.s1_k, args.s2_points,
-                                 args.s2_k, args.fuse_slope, args.act_threshold)
+                                 args.s2_k, args.fuse_slope, args.act_threshold,
+                                 args.attn_threshold)
     if args.trace:
         print(json.dumps({"stage": "config", **cfg}), file=sys.stderr)
     for path in args.clouds:

@@ -290,6 +290,9 @@ def main(argv=None):
     ap.add_argument("--s1-k", type=int, default=16)
     ap.add_argument("--s2-points", type=int, default=128)
     ap.add_argument("--s2-k", type=int, default=16)
+    ap.add_argument("--attn-threshold", type=float, default=None,
+                    help="threshold of H(A) on the attention map (default: act_threshold, "
+                         "0.5; docs/MODEL-READING.md)")
     ap.add_argument("--epochs", type=float, default=20)
     ap.add_argument("--steps-per-epoch", type=int, default=0, help="0 = one per usable query")
     ap.add_argument("--lr", type=float, default=5e-5)
@@ -349,7 +352,7 @@ def main(argv=None):
     fh = open(os.path.join(a.out, "train.log"), "a")
     cfg = BPTConfig(c_emb=a.c_emb, s1_points=a.s1_points, s1_k=a.s1_k, c1=a.c1,
                     s2_points=a.s2_points, s2_k=a.s2_k, c2=a.c2, n_sa=a.n_sa, c_qk=a.c_qk,
-                    c_fuse=a.c_fuse, d_out=a.d_out)
+                    c_fuse=a.c_fuse, d_out=a.d_out, attn_threshold=a.attn_threshold)
     binary = bool(a.binary)
     log(fh, f"args {json.dumps(vars(a))}")
     log(fh, f"config {json.dumps(cfg.to_dict())} binary={binary}")
@@ -365,14 +368,16 @@ def main(argv=None):
             ck0 = {"model": m0.state_dict(), "cfg": m0.cfg.to_dict(), "binary": m0.binary}
         else:
             ck0 = torch.load(a.init_from)
-        # the grouping sizes may differ (the weights do not depend on them:
-        # a warm start with more or fewer centroids); everything else may not
-        same = {k: v for k, v in ck0["cfg"].items() if k not in GEO_KEYS}
-        if same != {k: v for k, v in cfg.to_dict().items() if k not in GEO_KEYS}:
+        # the grouping sizes and the attention threshold may differ (the
+        # weights do not depend on them: a warm start with more or fewer
+        # centroids, or another threshold); everything else may not
+        free = GEO_KEYS + ("attn_threshold",)
+        same = {k: v for k, v in ck0["cfg"].items() if k not in free}
+        if same != {k: v for k, v in cfg.to_dict().items() if k not in free}:
             raise SystemExit(f"--init-from {a.init_from}: configuration differs")
-        regrouped = [k for k in GEO_KEYS if ck0["cfg"].get(k) != getattr(cfg, k)]
+        regrouped = [k for k in free if ck0["cfg"].get(k) != getattr(cfg, k)]
         if regrouped:
-            log(fh, "--init-from: grouping " + ", ".join(
+            log(fh, "--init-from: configuration " + ", ".join(
                 f"{k} {ck0['cfg'].get(k)} -> {getattr(cfg, k)}" for k in regrouped))
         sd0 = ck0["model"]
         if any(".parametrizations." in k for k in sd0):

@@ -24,8 +24,12 @@ pub struct Options {
     pub s2_k: u32,
     /// Negative slope after conv_fuse.
     pub fuse_slope: f32,
-    /// Threshold of the {0,1} binarizer.
+    /// Threshold of the {0,1} binarizer of every binary layer with a
+    /// non-negative input.
     pub act_threshold: f32,
+    /// Threshold of `H(A)` on the column-normalised attention map (the blob
+    /// header's `act_threshold`); `None`: `act_threshold`.
+    pub attn_threshold: Option<f32>,
 }
 
 impl Default for Options {
@@ -40,6 +44,7 @@ impl Default for Options {
             s2_k: d.s2_k,
             fuse_slope: d.fuse_slope,
             act_threshold: d.act_threshold,
+            attn_threshold: None,
         }
     }
 }
@@ -321,7 +326,7 @@ pub fn convert(ck: &Checkpoint, opts: &Options) -> Result<Converted> {
         d_out: d_out as u32,
         has_head,
         fuse_slope: opts.fuse_slope,
-        act_threshold: opts.act_threshold,
+        act_threshold: opts.attn_threshold.unwrap_or(opts.act_threshold),
     };
     if opts.precision == Precision::Fp && opts.real_dtype != RealDtype::F32 {
         bail!("--precision fp keeps every weight in f32; --real-weights must be f32");

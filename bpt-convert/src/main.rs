@@ -69,9 +69,13 @@ enum Cmd {
         /// Negative slope of the activation after conv_fuse (0 = ReLU).
         #[arg(long, default_value_t = 0.2)]
         fuse_slope: f32,
-        /// Threshold of the {0,1} binarizer.
+        /// Threshold of the {0,1} binarizer of the binary layers.
         #[arg(long, default_value_t = 0.5)]
         act_threshold: f32,
+        /// Threshold of H(A) on the column-normalised attention map
+        /// (default: --act-threshold).
+        #[arg(long)]
+        attn_threshold: Option<f32>,
     },
     /// Memory budget of a blob: flash per layer, arena for N points, work per stage.
     Report {
@@ -167,6 +171,7 @@ fn run(cli: Cli) -> Result<()> {
             s2_k,
             fuse_slope,
             act_threshold,
+            attn_threshold,
         } => {
             let opts = Options {
                 precision: match precision {
@@ -184,6 +189,7 @@ fn run(cli: Cli) -> Result<()> {
                 s2_k,
                 fuse_slope,
                 act_threshold,
+                attn_threshold,
             };
             cmd_convert(&input, &output, &opts)
         }

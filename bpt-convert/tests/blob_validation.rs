@@ -147,6 +147,7 @@ fn tiny_opts(precision: Precision, real_dtype: RealDtype) -> Options {
         // With random weights and 8 channels, the default 0.5 leaves most
         // {0, 1} activations at 0; 0 keeps the binary network alive.
         act_threshold: 0.0,
+        attn_threshold: None,
         ..Options::default()
     }
 }

@@ -114,3 +114,33 @@ fn small_fp_calibrated() {
         small_opts(Precision::Fp),
     );
 }
+
+/// The attention map with its own threshold (`--attn-threshold 0.1`,
+/// docs/MODEL-READING.md item 5): the header carries it, every binary layer
+/// keeps `--act-threshold`, and the runtime matches the NumPy reference run
+/// with `attn_threshold = 0.1`, whose descriptors differ from the default's.
+#[test]
+fn small_binary_attention_threshold() {
+    let opts = bpt_convert::convert::Options {
+        attn_threshold: Some(0.1),
+        ..small_opts(Precision::Binary)
+    };
+    let bytes = blob("small.safetensors", &opts);
+    let model = bpt_rt::Model::from_bytes(bytes.bytes()).unwrap();
+    assert_eq!(model.config().act_threshold, 0.1);
+    let bpt_core::format::Transformer::Binary(t) = model.blob().transformer else {
+        panic!("binary blob expected")
+    };
+    let mut steps = vec![t.pt[0], t.pt[1], t.fuse];
+    for sa in t.sa.iter().take(model.config().n_sa as usize) {
+        steps.extend([sa.q, sa.v]);
+    }
+    for (i, l) in steps.iter().enumerate() {
+        assert_eq!(l.threshold, 0.5, "step layer {i}");
+    }
+    check("small.safetensors", "small.binary_attn0.1.jsonl", opts);
+    assert_ne!(
+        golden("small.binary_attn0.1.jsonl"),
+        golden("small.binary.jsonl")
+    );
+}
