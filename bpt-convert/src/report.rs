@@ -66,6 +66,7 @@ pub fn report(model: &Model<'_>, n: usize) -> Value {
             "s2_points": cfg.s2_points, "s2_k": cfg.s2_k, "c2": cfg.c2, "n_sa": cfg.n_sa, "c_qk": cfg.c_qk,
             "c_fuse": cfg.c_fuse, "d_out": cfg.d_out, "has_head": cfg.has_head,
             "real_weights": format!("{:?}", cfg.real_dtype).to_lowercase(),
+            "fuse_slope": cfg.fuse_slope, "attention_threshold": cfg.act_threshold,
         },
         "flash": {"total_bytes": total, "header_bytes": total - weights_total - 4, "crc_bytes": 4, "layers": layers},
         "arena": {
@@ -103,6 +104,10 @@ pub fn print_text(r: &Value) {
         "config: c_emb {} | stage 1: {} x {} nn -> {} | stage 2: {} x {} nn -> {} | {} attention blocks (c_qk {}) | conv_fuse {} | d_out {}{}",
         c["c_emb"], c["s1_points"], c["s1_k"], c["c1"], c["s2_points"], c["s2_k"], c["c2"], c["n_sa"], c["c_qk"], c["c_fuse"], c["d_out"],
         if c["has_head"].as_bool() == Some(true) { " (head)" } else { "" }
+    );
+    println!(
+        "        fuse slope {} | attention map H(A >= {})",
+        c["fuse_slope"], c["attention_threshold"]
     );
     let f = &r["flash"];
     println!(

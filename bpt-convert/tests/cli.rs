@@ -274,3 +274,31 @@ fn folding_overflow_is_named() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("does not fit f16"));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `convert --attn-threshold` reaches the blob, and `report` shows both
+/// the default and the given attention threshold.
+#[test]
+fn attention_threshold_option_reaches_the_report() {
+    let dir = tmpdir("attn");
+    let ck = root().join("tests/fixtures/ckpt/small.safetensors");
+    for (extra, want) in [(None, 0.5), (Some("0.1"), 0.1)] {
+        let out = dir.join("out.bpt");
+        let mut cmd = bin();
+        cmd.arg("convert").arg(&ck).arg("-o").arg(&out).args(SMALL);
+        if let Some(t) = extra {
+            cmd.args(["--attn-threshold", t]);
+        }
+        assert!(cmd.output().unwrap().status.success());
+        let o = bin()
+            .arg("report")
+            .arg(&out)
+            .args(["--points", "256", "--json"])
+            .output()
+            .unwrap();
+        assert!(o.status.success());
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let got = v["config"]["attention_threshold"].as_f64().unwrap();
+        assert!((got - want).abs() < 1e-7, "{extra:?}: {got}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
