@@ -12,6 +12,8 @@ passing those options (``--s1-points ... --s2-k``, ``--fuse-slope``,
 ``--act-threshold``) and ``--precision``. ``--s2-points N`` exports the same
 weights for N second-stage centroids instead of the trained number (the
 weights do not depend on it; v7 is v6 exported with ``--s2-points 128``).
+``--attn-threshold T`` exports them with the attention map's ``H(A)`` at T
+(docs/MODEL-READING.md, item 5): the same weights, another network.
 
     python3 models/export.py --runtime-recall models/default.bpt --bench /tmp/bench
 
@@ -65,13 +67,15 @@ def has_twin_structure(sd):
 
 
 def export(ckpt, out, bpt=None, precision=None, convert="target/release/bpt-convert",
-           s2_points=None):
+           s2_points=None, attn_threshold=None):
     model, cfg, ck = load_trained(ckpt)
     if s2_points:
         # the weights do not depend on the grouping sizes (1x1 convs, attention
         # and max-pool over any number of centroids): the same network, run
         # with another number of stage-2 centroids
         cfg = BPTConfig(**{**cfg.to_dict(), "s2_points": s2_points})
+    if attn_threshold is not None:
+        cfg = BPTConfig(**{**cfg.to_dict(), "attn_threshold": float(attn_threshold)})
     sd = export_state_dict(model)
     meta = {"bpt_config": json.dumps(cfg.to_dict()), "trained_binary": str(bool(ck["binary"])),
             "train_step": str(ck.get("step")),
@@ -133,6 +137,8 @@ def main(argv=None):
     ap.add_argument("--convert", default="target/release/bpt-convert")
     ap.add_argument("--s2-points", type=int, default=None,
                     help="export for this many stage-2 centroids instead of the trained number")
+    ap.add_argument("--attn-threshold", type=float, default=None,
+                    help="export with this threshold of H(A) on the attention map")
     a = ap.parse_args(argv)
     if a.runtime_recall:
         print(json.dumps({"blob": a.runtime_recall, **runtime_recall(a.runtime_recall, a.bench,
@@ -140,7 +146,7 @@ def main(argv=None):
         return 0
     if not a.ckpt or not a.out:
         ap.error("ckpt and -o are required")
-    export(a.ckpt, a.out, a.bpt, a.precision, a.convert, a.s2_points)
+    export(a.ckpt, a.out, a.bpt, a.precision, a.convert, a.s2_points, a.attn_threshold)
     return 0
 
 
