@@ -527,15 +527,14 @@ def main():
     print(f"weights and clouds in {time.time() - t0:.1f} s "
           "(the 'unused tensor linear1.weight' warnings below are expected)")
 
-    jobs = [("default", DEFAULT, "binary"), ("default", DEFAULT, "fp"),
-            ("small", SMALL, "binary"), ("small", SMALL, "fp"),
-            ("small_bf16", SMALL, "binary"), ("small_f64", SMALL, "binary"),
-            ("small_fp", SMALL, "fp")]
-    # the same small checkpoint with H(A) at 0.1 on the attention map (its own
+    # the small checkpoint also with H(A) at 0.1 on the attention map (its own
     # threshold, docs/MODEL-READING.md item 5): up to ten tokens per column
     small_attn = dict(SMALL, opts=dict(SMALL["opts"], attn_threshold=0.1))
-    jobs = [(ck_, c, p_, p_) for ck_, c, p_ in jobs] + [
-        ("small", small_attn, "binary", "binary_attn0.1")]
+    # (checkpoint, configuration, precision, golden name: CKPT.TAG.jsonl)
+    jobs = [("default", DEFAULT, "binary", "binary"), ("default", DEFAULT, "fp", "fp"),
+            ("small", SMALL, "binary", "binary"), ("small", SMALL, "fp", "fp"),
+            ("small_bf16", SMALL, "binary", "binary"), ("small_f64", SMALL, "binary", "binary"),
+            ("small_fp", SMALL, "fp", "fp"), ("small", small_attn, "binary", "binary_attn0.1")]
     problems, results = [], {}
     for ckpt, c, prec, tag in jobs:
         t1 = time.time()

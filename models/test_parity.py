@@ -14,6 +14,8 @@ points, plus (``--bench``) a few PointNetVLAD ``.bin`` submaps of a benchmark.
 The geometry options are read from the safetensors metadata (``bpt_config``).
 ``--pair`` checks another safetensors/blob pair instead (a candidate, before
 it is copied over the committed model).
+PyTorch is also checked against the NumPy reference's goldens of the small
+fixture checkpoint, with the attention threshold at 0.5 and at 0.1.
 
 Without torch the test is skipped (exit 0 with a message): CI does not need
 torch. bpt-convert is ``$BPT_CONVERT``, ``--convert``, or
@@ -106,6 +108,56 @@ def run_parity(convert=None, bench=None, n_bench=6, verbose=True, models=None):
     return checked, failures, worst
 
 
+# PyTorch against the NumPy reference's goldens of the small fixture
+# checkpoint (tests/fixtures/golden), with the attention map at the default
+# 0.5 and at its own threshold 0.1 (docs/MODEL-READING.md item 5): fails if
+# bpt_torch ignores attn_threshold, since the two goldens differ.
+GOLDENS = [("small.binary.jsonl", None), ("small.binary_attn0.1.jsonl", 0.1)]
+SMALL_GEO = dict(s1_points=64, s1_k=8, s2_points=32, s2_k=8)
+
+
+def run_goldens(verbose=True):
+    """Returns (n_checked, failures, worst) over GOLDENS."""
+    import torch
+    from safetensors.torch import load_file
+
+    sys.path.insert(0, HERE)
+    from bpt_torch import load_model
+
+    sd = {k: v.float() for k, v in
+          load_file(os.path.join(ROOT, "tests", "fixtures", "ckpt", "small.safetensors")).items()}
+    checked, failures, worst = 0, [], 0.0
+    for name, thr in GOLDENS:
+        model = load_model(sd, True, attn_threshold=thr, **SMALL_GEO)
+        with open(os.path.join(ROOT, "tests", "fixtures", "golden", name)) as fh:
+            cases = [json.loads(ln) for ln in fh if ln.strip()]
+        for case in cases:
+            x = torch.from_numpy(load_points(os.path.join(ROOT, case["cloud"])))[None]
+            with torch.no_grad():
+                d = model(x)[0].double().numpy()
+            g = np.asarray(case["descriptor"], np.float64)
+            rel = float(np.linalg.norm(d - g) / max(np.linalg.norm(g), 1e-30))
+            worst = max(worst, rel)
+            checked += 1
+            if verbose:
+                print(f"{'ok  ' if rel <= TOL else 'FAIL'} golden {name} {case['cloud']}: "
+                      f"rel L2 {rel:.2e}")
+            if rel > TOL:
+                failures.append(f"golden {name} {case['cloud']}: rel L2 {rel:.3e} > {TOL}")
+    return checked, failures, worst
+
+
+def test_goldens():
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        import pytest
+        pytest.skip("torch is not installed")
+    checked, failures, _ = run_goldens()
+    assert checked > 0
+    assert not failures, "\n".join(failures)
+
+
 def test_parity():
     try:
         import torch  # noqa: F401
@@ -137,6 +189,10 @@ def main(argv=None):
     checked, failures, worst = run_parity(a.convert, a.bench, a.n_bench,
                                           models=[tuple(x) for x in a.pair] if a.pair else None)
     print(f"{checked} descriptors checked, worst relative L2 {worst:.2e} (bound {TOL})")
+    g_checked, g_failures, g_worst = run_goldens()
+    print(f"{g_checked} golden descriptors checked (small fixture, attention threshold 0.5 "
+          f"and 0.1), worst relative L2 {g_worst:.2e} (bound {TOL})")
+    checked, failures = checked + g_checked, failures + g_failures
     if failures or not checked:
         print("\n".join(failures) or "nothing checked", file=sys.stderr)
         return 1

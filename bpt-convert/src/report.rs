@@ -4,6 +4,11 @@ use bpt_core::format::{self, layer_name};
 use bpt_rt::{budget, Model};
 use serde_json::{json, Value};
 
+/// An f32 as the f64 of its shortest decimal (0.2, not 0.20000000298023224).
+fn f32_value(x: f32) -> f64 {
+    x.to_string().parse().unwrap_or(f64::from(x))
+}
+
 fn encoding_name(e: u8) -> &'static str {
     match e {
         0 => "f32",
@@ -66,7 +71,7 @@ pub fn report(model: &Model<'_>, n: usize) -> Value {
             "s2_points": cfg.s2_points, "s2_k": cfg.s2_k, "c2": cfg.c2, "n_sa": cfg.n_sa, "c_qk": cfg.c_qk,
             "c_fuse": cfg.c_fuse, "d_out": cfg.d_out, "has_head": cfg.has_head,
             "real_weights": format!("{:?}", cfg.real_dtype).to_lowercase(),
-            "fuse_slope": cfg.fuse_slope, "attention_threshold": cfg.act_threshold,
+            "fuse_slope": f32_value(cfg.fuse_slope), "attention_threshold": f32_value(cfg.act_threshold),
         },
         "flash": {"total_bytes": total, "header_bytes": total - weights_total - 4, "crc_bytes": 4, "layers": layers},
         "arena": {

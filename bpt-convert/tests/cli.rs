@@ -297,8 +297,11 @@ fn attention_threshold_option_reaches_the_report() {
             .unwrap();
         assert!(o.status.success());
         let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-        let got = v["config"]["attention_threshold"].as_f64().unwrap();
-        assert!((got - want).abs() < 1e-7, "{extra:?}: {got}");
+        assert_eq!(
+            v["config"]["attention_threshold"].as_f64(),
+            Some(want),
+            "{extra:?}"
+        );
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
