@@ -92,11 +92,11 @@ pub fn bench(
     }))
 }
 
-/// Prints the result as text.
-pub fn print_text(r: &Value) {
+/// Prints the result as text (an error only if stdout is closed).
+pub fn print_text(r: &Value) -> std::io::Result<()> {
     let f = |v: &Value| v.as_f64().unwrap_or(0.0);
     let t = &r["total"];
-    println!(
+    outln!(
         "{} model, {} points, {} runs (after {} warm-up), 1 thread: median {:.2} ms, min {:.2} ms, max {:.2} ms",
         r["precision"].as_str().unwrap_or("?"),
         r["points"],
@@ -106,13 +106,16 @@ pub fn print_text(r: &Value) {
         f(&t["min_ms"]),
         f(&t["max_ms"])
     );
-    println!(
+    outln!(
         "  {:<12} {:>10} {:>10} {:>10}",
-        "stage", "median ms", "min ms", "max ms"
+        "stage",
+        "median ms",
+        "min ms",
+        "max ms"
     );
     for s in ["stage1", "stage2", "transformer", "fuse_head"] {
         let v = &r["stages"][s];
-        println!(
+        outln!(
             "  {:<12} {:>10.2} {:>10.2} {:>10.2}",
             s,
             f(&v["median_ms"]),
@@ -120,11 +123,12 @@ pub fn print_text(r: &Value) {
             f(&v["max_ms"])
         );
     }
-    println!("  (stage1 includes the embedding)");
-    println!(
+    outln!("  (stage1 includes the embedding)");
+    outln!(
         "  {} plan: arena {} bytes, blob {} bytes",
         r["plan"].as_str().unwrap_or("?"),
         r["arena_bytes"],
         r["blob_bytes"]
     );
+    Ok(())
 }

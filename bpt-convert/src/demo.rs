@@ -578,7 +578,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     );
     plot_demo(&args.png, &seq, &rep, &title)?;
     if args.json {
-        println!(
+        outln!(
             "{}",
             json!({
                 "model": args.model.to_string_lossy(),
@@ -611,7 +611,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         return Ok(());
     }
     let c = model.config();
-    println!(
+    outln!(
         "model {} ({:?}, d_out {}, {} bytes); sequence {}: {} submaps of {} points",
         args.model.display(),
         c.precision,
@@ -621,15 +621,15 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         n,
         seq.submaps[0].len()
     );
-    println!(
+    outln!(
         "loop closure: query {} with the newest {} frames excluded; accept when {rule}; ground truth: \
          within {} m",
         rep.placedb_type, args.exclude, args.gt_radius
     );
-    println!();
-    println!("  frame  matched   L2 dist  ratio  gt dist   verdict");
+    outln!();
+    outln!("  frame  matched   L2 dist  ratio  gt dist   verdict");
     for cl in &rep.closures {
-        println!(
+        outln!(
             "  {:5}  {:7}  {:8.4}  {:5.3}  {:6.1} m  {}",
             cl.frame,
             cl.matched,
@@ -639,15 +639,15 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             if cl.correct { "true" } else { "FALSE" }
         );
     }
-    println!();
-    println!(
+    outln!();
+    outln!(
         "{} closures detected: {} true, {} false; {} frames revisit a place",
         rep.closures.len(),
         rep.n_true,
         rep.n_false,
         rep.n_revisits
     );
-    println!(
+    outln!(
         "recall {}  precision {}   (recall at 100 % precision: {:.1} %{})",
         show(rep.recall()),
         show(rep.precision()),
@@ -667,19 +667,19 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             ))
             .unwrap_or_default()
     );
-    println!(
+    outln!(
         "time: {:.2} ms per descriptor, {:.1} us per PlaceDb query + add ({:.2} s in all)",
         ms_desc,
         us_db,
         wall.as_secs_f64()
     );
-    println!(
+    outln!(
         "memory: arena {} bytes, {} {} bytes, model blob {} bytes",
         rep.arena_bytes,
         rep.placedb_type,
         rep.placedb_bytes,
         bytes.bytes().len()
     );
-    println!("wrote {}", args.png.display());
+    outln!("wrote {}", args.png.display());
     Ok(())
 }

@@ -1211,9 +1211,9 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                 m.insert("baseline".into(), serde_json::Value::Null);
             }
         }
-        println!("{o}");
+        outln!("{o}");
     } else {
-        println!(
+        outln!(
             "model {} ({:?}, d_out {}), {} submaps of {} points described in {:.1} s with {} thread(s): \
              {:.2} ms per descriptor, arena {} bytes",
             args.model.display(),
@@ -1226,7 +1226,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             ms(d.bpt_time, d.count),
             d.arena_bytes
         );
-        println!(
+        outln!(
             "{} queries evaluated over {} (database, query) run pairs ({} skipped without a positive \
              within {} m; 1% = {:.1} candidates)",
             bpt.n_queries,
@@ -1236,19 +1236,20 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             bpt.one_percent_n
         );
         let line = |name: &str, r: &Recall| {
-            println!(
+            outln!(
                 "{name:<14} recall@1 {:6.2} %   recall@1% {:6.2} %   recall@5 {:6.2} %   recall@10 {:6.2} %   recall@25 {:6.2} %",
                 r.at_1(),
                 r.recall_at_1pct,
                 r.recall_at_n[4],
                 r.recall_at_n[9],
                 r.recall_at_n[N_TOP - 1]
-            )
+            );
+            Ok::<(), std::io::Error>(())
         };
-        line("BPT", &bpt);
+        line("BPT", &bpt)?;
         if let Some(b) = &base {
-            line(args.baseline.name(), b);
-            println!(
+            line(args.baseline.name(), b)?;
+            outln!(
                 "{}: {:.2} ms per descriptor, ranking {:.1} s",
                 args.baseline.name(),
                 ms(d.baseline_time, d.count),
@@ -1292,7 +1293,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             &curves,
         )?;
         if !args.json {
-            println!("wrote {}", png.display());
+            outln!("wrote {}", png.display());
         }
     }
     Ok(())

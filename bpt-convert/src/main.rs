@@ -5,6 +5,7 @@ use bpt_convert::blobfile::{write_atomic, AlignedBytes};
 use bpt_convert::checkpoint::Checkpoint;
 use bpt_convert::cloud::{self, CloudFormat};
 use bpt_convert::convert::{self, Options};
+use bpt_convert::outln;
 use bpt_convert::reference;
 use bpt_core::{Precision, RealDtype};
 use bpt_rt::Model;
@@ -150,6 +151,10 @@ fn main() {
         }
     };
     if let Err(e) = run(cli) {
+        if bpt_convert::is_broken_pipe(&e) {
+            // the reader of our stdout has gone (`| head`): not an error
+            std::process::exit(0);
+        }
         let msg: Vec<String> = e.chain().map(|c| c.to_string()).collect();
         eprintln!("error: {}", msg.join(": "));
         std::process::exit(1);
@@ -224,9 +229,9 @@ fn run(cli: Cli) -> Result<()> {
             };
             let r = bpt_convert::bench::bench(&m, &pts, runs, warmup, !compact)?;
             if json {
-                println!("{r}");
+                outln!("{r}");
             } else {
-                bpt_convert::bench::print_text(&r);
+                bpt_convert::bench::print_text(&r)?;
             }
             Ok(())
         }
@@ -245,9 +250,9 @@ fn run(cli: Cli) -> Result<()> {
             }
             let r = bpt_convert::report::report(&m, points);
             if json {
-                println!("{r}");
+                outln!("{r}");
             } else {
-                bpt_convert::report::print_text(&r);
+                bpt_convert::report::print_text(&r)?;
             }
             Ok(())
         }
@@ -364,13 +369,13 @@ fn cmd_describe(
                 .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         }
         if json {
-            println!(
+            outln!(
                 "{}",
                 serde_json::json!({ "cloud": path.to_string_lossy(), "descriptor": desc })
             );
         } else {
             let vals: Vec<String> = desc.iter().map(|v| format!("{v:.6}")).collect();
-            println!("{}: {}", path.display(), vals.join(" "));
+            outln!("{}: {}", path.display(), vals.join(" "));
         }
     }
     Ok(())

@@ -97,36 +97,44 @@ fn t(v: &Value) -> String {
     v.as_str().map_or_else(|| v.to_string(), str::to_string)
 }
 
-/// Prints the report as text.
-pub fn print_text(r: &Value) {
+/// Prints the report as text (an error only if stdout is closed).
+pub fn print_text(r: &Value) -> std::io::Result<()> {
     let c = &r["config"];
-    println!(
+    outln!(
         "model: {} precision, real weights {}",
         r["precision"].as_str().unwrap_or("?"),
         c["real_weights"].as_str().unwrap_or("?")
     );
-    println!(
+    outln!(
         "config: c_emb {} | stage 1: {} x {} nn -> {} | stage 2: {} x {} nn -> {} | {} attention blocks (c_qk {}) | conv_fuse {} | d_out {}{}",
         c["c_emb"], c["s1_points"], c["s1_k"], c["c1"], c["s2_points"], c["s2_k"], c["c2"], c["n_sa"], c["c_qk"], c["c_fuse"], c["d_out"],
         if c["has_head"].as_bool() == Some(true) { " (head)" } else { "" }
     );
-    println!(
+    outln!(
         "        fuse slope {} | attention map H(A >= {})",
-        c["fuse_slope"], c["attention_threshold"]
+        c["fuse_slope"],
+        c["attention_threshold"]
     );
     let f = &r["flash"];
-    println!(
+    outln!(
         "\nflash: {} bytes ({:.1} KiB), of which header + config + layer table {} bytes, CRC 4",
         f["total_bytes"],
         f["total_bytes"].as_f64().unwrap_or(0.0) / 1024.0,
         f["header_bytes"]
     );
-    println!(
+    outln!(
         "  {:<28} {:>7} {:>6} {:>6} {:>10} {:>8} {:>8} {:>10}",
-        "layer", "enc", "c_in", "c_out", "weights", "scale", "shift", "flash"
+        "layer",
+        "enc",
+        "c_in",
+        "c_out",
+        "weights",
+        "scale",
+        "shift",
+        "flash"
     );
     for l in f["layers"].as_array().into_iter().flatten() {
-        println!(
+        outln!(
             "  {:<28} {:>7} {:>6} {:>6} {:>10} {:>8} {:>8} {:>10}",
             t(&l["layer"]),
             t(&l["encoding"]),
@@ -139,14 +147,14 @@ pub fn print_text(r: &Value) {
         );
     }
     let a = &r["arena"];
-    println!(
+    outln!(
         "\narena for {} points: {} bytes ({:.1} KiB)",
         a["points"],
         a["total_bytes"],
         a["total_bytes"].as_f64().unwrap_or(0.0) / 1024.0
     );
     for (k, v) in a["phases"].as_object().into_iter().flatten() {
-        println!("  {k:<22} {:>10} bytes", t(v));
+        outln!("  {k:<22} {:>10} bytes", t(v));
     }
     let live: Vec<&str> = a["live_at_peak"]
         .as_array()
@@ -154,23 +162,25 @@ pub fn print_text(r: &Value) {
         .flatten()
         .filter_map(|v| v.as_str())
         .collect();
-    println!(
+    outln!(
         "  peak during {}: live together: {} (+16 bytes alignment slack)",
         a["peak_phase"].as_str().unwrap_or(""),
         live.join(" + ")
     );
-    println!("\nwork per descriptor (MACs):");
+    outln!("\nwork per descriptor (MACs):");
     for s in ["stage1", "stage2", "transformer", "fuse_head", "total"] {
         let w = &r["work"][s];
-        println!(
+        outln!(
             "  {:<12} real {:>14}   binary {:>14}",
             s,
             t(&w["real_macs"]),
             t(&w["binary_macs"])
         );
     }
-    println!(
+    outln!(
         "\ndescriptor: {} floats ({} bytes)",
-        r["descriptor"]["floats"], r["descriptor"]["bytes"]
+        r["descriptor"]["floats"],
+        r["descriptor"]["bytes"]
     );
+    Ok(())
 }

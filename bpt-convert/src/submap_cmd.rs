@@ -460,7 +460,7 @@ pub fn run(args: &SubmapArgs) -> Result<()> {
     let (out, st, a) = build(args)?;
     write_submap(&args.output, &out)?;
     if args.json {
-        println!("{}", stats_json(&st, &a));
+        outln!("{}", stats_json(&st, &a));
     }
     eprintln!(
         "wrote {} ({} points): {}",

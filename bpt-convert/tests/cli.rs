@@ -305,3 +305,40 @@ fn attention_threshold_option_reaches_the_report() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `bpt-convert report X | head` must not panic when `head` has gone: the
+/// pipe's read end is closed before the command starts, so every write to
+/// its stdout fails with `BrokenPipe`; it ends quietly with status 0.
+#[test]
+fn closed_stdout_ends_quietly() {
+    let dir = tmpdir("pipe");
+    let ck = root().join("tests/fixtures/ckpt/small.safetensors");
+    let blob = dir.join("small.bpt");
+    let o = bin()
+        .arg("convert")
+        .arg(&ck)
+        .arg("-o")
+        .arg(&blob)
+        .args(SMALL)
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    for json in [false, true] {
+        let (reader, writer) = std::io::pipe().unwrap();
+        drop(reader);
+        let mut cmd = bin();
+        cmd.arg("report").arg(&blob).args(["--points", "256"]);
+        if json {
+            cmd.arg("--json");
+        }
+        let o = cmd
+            .stdout(writer)
+            .stderr(std::process::Stdio::piped())
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!err.contains("panicked"), "json {json}: {err}");
+        assert_eq!(o.status.code(), Some(0), "json {json}: {err}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
