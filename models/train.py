@@ -24,13 +24,15 @@ schedule runs over the planned steps or the time to the deadline, whichever
 is shorter, so it reaches lr_end at the end either way.
 
 FPS/kNN indices depend only on the cloud, so they are computed once per cloud
-and cached (OUT/../geo_*.pt keyed by the geometry options).
+and cached (OUT/../geo_*.pt keyed by the geometry options and a hash of the
+clouds).
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime as dt
+import hashlib
 import json
 import math
 import os
@@ -76,14 +78,16 @@ class Data:
             os.path.join(os.path.abspath(eval_root), e.path) if eval_root else e.path
             for e in self.test_ents]
         self.n_train = len(self.train_ents)
-        key = f"s1_{cfg.s1_points}_{cfg.s1_k}_s2_{cfg.s2_points}_{cfg.s2_k}"
-        if eval_root:
-            key += "_eval_" + os.path.basename(os.path.abspath(eval_root))
-        cache = os.path.join(cache_dir, f"geo_{key}.pt")
         t0 = time.time()
         self.xyz = torch.from_numpy(np.stack([self.ds.load_submap(p) for p in paths]))
         log(fh, f"loaded {len(paths)} clouds ({self.n_train} train, {len(self.test_ents)} test) "
                 f"in {time.time() - t0:.1f} s")
+        # keyed by the grouping sizes and the clouds themselves (their order
+        # and bytes), so that another benchmark with the same file names, or
+        # one regenerated in place, never reuses a stale cache
+        digest = hashlib.sha256(self.xyz.numpy().tobytes()).hexdigest()[:16]
+        key = f"s1_{cfg.s1_points}_{cfg.s1_k}_s2_{cfg.s2_points}_{cfg.s2_k}_{digest}"
+        cache = os.path.join(cache_dir, f"geo_{key}.pt")
         if os.path.exists(cache):
             c = torch.load(cache)
             assert c["paths"] == paths, "geometry cache does not match the data"
