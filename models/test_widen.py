@@ -14,7 +14,10 @@ binary attention is not degenerate, on random clouds:
 * the widened model of a flip-equivariant model is still flip-equivariant
   (the weights keep the twin structure exactly);
 * the same widening without the column halving changes the descriptors (so the
-  comparison can fail).
+  comparison can fail);
+* ``widen_fuse(model, 4)`` (c_fuse x 4 and a float head averaging the copies;
+  on a model without a head and on one with a head) gives the same
+  descriptors, and a head that sums the copies instead does not.
 
 Without torch the test is skipped (exit 0 with a message), like test_parity.py.
 """
@@ -40,12 +43,12 @@ def _modules():
     return bpt_torch, widen
 
 
-def _model(bt, binary, flip, seed):
+def _model(bt, binary, flip, seed, d_out=0):
     import torch
 
     torch.manual_seed(seed)
     cfg = bt.BPTConfig(c_emb=8, s1_points=32, s1_k=8, c1=16, s2_points=16, s2_k=8, c2=16,
-                       n_sa=2, c_qk=8, c_fuse=32, d_out=0)
+                       n_sa=2, c_qk=8, c_fuse=32, d_out=d_out)
     m = bt.BPT(cfg, binary=binary)
     with torch.no_grad():
         for mod in m.modules():
@@ -102,6 +105,28 @@ def check(bt, wd, binary, flip):
     return err, err_bad
 
 
+def check_fuse(bt, wd, binary, flip, d_out):
+    import torch
+
+    m = _model(bt, binary, flip, seed=11 + 2 * binary + flip, d_out=d_out)
+    x = _clouds()
+    w = wd.widen_fuse(m, 4).eval()
+    assert w.cfg.c_fuse == 4 * m.cfg.c_fuse and w.cfg.has_head
+    assert w.cfg.d_out == (d_out or m.cfg.c_fuse)
+    with torch.no_grad():
+        d0, d1 = m(x), w(x)
+        w.head.weight.mul_(4.0)  # the copies summed, not averaged
+        bad = w(x)
+    err, err_bad = _rel(d0, d1), _rel(d0, bad)
+    tag = f"fuse binary={binary} flip={flip} d_out={d_out}"
+    assert err <= 1e-5, f"{tag}: widened differs by {err:.3e}"
+    assert err_bad > 1e-2, f"{tag}: summed head too close ({err_bad})"
+    return err, err_bad
+
+
+FUSE_CASES = [(b, f, d) for b in (True, False) for f in (False, True) for d in (0, 24)]
+
+
 def main():
     mods = _modules()
     if mods is None:
@@ -113,6 +138,10 @@ def main():
             err, bad = check(bt, wd, binary, flip)
             print(f"binary={binary!s:5} flip={flip!s:5}: widened rel diff {err:.2e}, "
                   f"unhalved {bad:.2e}")
+    for binary, flip, d_out in FUSE_CASES:
+        err, bad = check_fuse(bt, wd, binary, flip, d_out)
+        print(f"fuse x4 binary={binary!s:5} flip={flip!s:5} d_out={d_out:2}: rel diff "
+              f"{err:.2e}, summed head {bad:.2e}")
     print("test_widen: ok")
     return 0
 
@@ -127,6 +156,8 @@ def test_widen():
     for binary in (True, False):
         for flip in (False, True):
             check(bt, wd, binary, flip)
+    for binary, flip, d_out in FUSE_CASES:
+        check_fuse(bt, wd, binary, flip, d_out)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 """Widen a trained BPT's transformer width c2 by channel duplication, keeping
 its function: a warm start for a wider model (train.py --init-from).
 
-    python3 models/widen.py RUN/last.pt --factor 2 -o WIDE.pt [--noise 0.05] \
+    python3 models/widen.py RUN/last.pt|MODEL.safetensors --factor 2 -o WIDE.pt [--noise 0.05] \
         [--check /tmp/bench_seed7 --n-check 24]
 
 Every c2-wide feature x becomes [x; x] (new channel j is old channel
@@ -47,8 +47,8 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from bpt_torch import BPT, BPTConfig, bake, make_flip_equivariant  # noqa: E402
-from export import load_trained  # noqa: E402
+from bpt_torch import BPT, BPTConfig, bake, load_exported, make_flip_equivariant  # noqa: E402
+from export import has_twin_structure, load_trained  # noqa: E402
 
 
 def widen_state_dict(sd, cfg, f, col_scale):
@@ -106,15 +106,45 @@ def widen(plain, factor, halve=True):
     return wide.train(plain.training)
 
 
+def widen_fuse(plain, factor):
+    """A new BPT computing what ``plain`` does with c_fuse multiplied by
+    ``factor`` (a power of two) and a float head: conv_fuse's rows (and its
+    BN) repeated, which leaves its alpha and mean W unchanged, so every copy
+    of a pooled channel equals the original; the head averages the copies
+    (without a head in ``plain``, the new head is that average alone:
+    ``[I/f, ..., I/f]``, zero bias, d_out = the old c_fuse)."""
+    if factor < 2 or factor & (factor - 1):
+        raise ValueError(f"widening factor {factor}: a power of two >= 2 is needed")
+    cfg = plain.cfg
+    d_out = cfg.d_out if cfg.has_head else cfg.c_fuse
+    wide_cfg = BPTConfig(**{**cfg.to_dict(), "c_fuse": cfg.c_fuse * factor, "d_out": d_out})
+    wide = BPT(wide_cfg, binary=plain.binary)
+    sd = {}
+    for k, v in plain.state_dict().items():
+        if k.startswith(("conv_fuse.0.", "conv_fuse.1.")) and k.rpartition(".")[2] != \
+                "num_batches_tracked":
+            sd[k] = v.repeat(factor, *([1] * (v.dim() - 1)))
+        elif k == "head.weight":
+            sd[k] = v.repeat(1, factor) / factor
+        else:
+            sd[k] = v.clone()
+    if not cfg.has_head:
+        eye = torch.eye(cfg.c_fuse) / factor
+        sd["head.weight"] = eye.repeat(1, factor)
+        sd["head.bias"] = torch.zeros(cfg.c_fuse)
+    wide.load_state_dict(sd)
+    return wide.train(plain.training)
+
+
 WIDENED = ("gather_local_1.conv", "pt_last.", "conv_fuse.0.")
 
 
 @torch.no_grad()
-def add_noise(model, scale, gen):
+def add_noise(model, scale, gen, prefixes=WIDENED):
     """Gaussian noise of `scale` x std on the widened layers' weights."""
     n = 0
     for name, p in model.named_parameters():
-        if not name.startswith(WIDENED) or not name.endswith("weight") or p.dim() < 2:
+        if not name.startswith(prefixes) or not name.endswith("weight") or p.dim() < 2:
             continue
         if "after_norm" in name or ".bn" in name:
             continue
@@ -128,17 +158,27 @@ def main():
     ap.add_argument("ckpt")
     ap.add_argument("-o", "--out", required=True)
     ap.add_argument("--factor", type=int, default=2, help="a power of two")
+    ap.add_argument("--fuse", action="store_true",
+                    help="widen c_fuse (and add a float head) instead of c2")
     ap.add_argument("--noise", type=float, default=0.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--check", default=None, help="a benchmark dir: compare descriptors")
     ap.add_argument("--n-check", type=int, default=16)
     a = ap.parse_args()
 
-    plain, cfg, ck = load_trained(a.ckpt)
+    if a.ckpt.endswith(".safetensors"):
+        # an exported model (export.py), e.g. the shipped one
+        plain = load_exported(a.ckpt)
+        cfg, ck = plain.cfg, {"model": plain.state_dict()}
+    else:
+        plain, cfg, ck = load_trained(a.ckpt)
     binary = plain.binary
-    flip = any(".parametrizations." in k for k in ck["model"])
+    # flip-equivariant: a training checkpoint's parametrizations, or an
+    # exported model's twin structure (the noise is then projected onto it)
+    flip = (any(".parametrizations." in k for k in ck["model"])
+            or has_twin_structure(plain.state_dict()))
 
-    wide = widen(plain, a.factor).eval()
+    wide = (widen_fuse if a.fuse else widen)(plain, a.factor).eval()
     wide_cfg = wide.cfg
 
     if a.check:
@@ -154,7 +194,7 @@ def main():
               f"over {len(pick)} clouds")
     if a.noise:
         gen = torch.Generator().manual_seed(a.seed)
-        n = add_noise(wide, a.noise, gen)
+        n = add_noise(wide, a.noise, gen, ("conv_fuse.0.",) if a.fuse else WIDENED)
         print(f"noise {a.noise} x std on {n} weight tensors")
     if flip:
         make_flip_equivariant(wide)  # projects the noise onto the twin structure
@@ -170,6 +210,7 @@ def main():
                 "step": 0, "widened_from": os.path.abspath(a.ckpt), "factor": a.factor,
                 "noise": a.noise}, a.out)
     print(f"wrote {a.out}: c2 {cfg.c2} -> {wide_cfg.c2}, c_qk {wide_cfg.c_qk}, "
+          f"c_fuse {cfg.c_fuse} -> {wide_cfg.c_fuse}, d_out {wide_cfg.d_out}, "
           f"{n_par} parameters")
 
 
