@@ -19,6 +19,7 @@ Without torch the test is skipped (exit 0 with a message), like test_parity.py.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -55,11 +56,16 @@ def run_smoke():
         # best.pt must hold its tensors exactly
         import torch
         from safetensors.torch import load_file
+        from safetensors import safe_open
         st = os.path.join(HERE, "default.safetensors")
+        with safe_open(st, "numpy") as f:  # the shipped model's widths, from its metadata
+            cfg = json.loads(f.metadata()["bpt_config"])
+        widths = [x for k in ("c2", "c_qk", "c_fuse", "d_out")
+                  for x in (f"--{k.replace('_', '-')}", str(cfg[k]))]
         out = os.path.join(tmp, "init", "r")
         subprocess.run([sys.executable, os.path.join(HERE, "train.py"), "--data", towns[0],
-                        "--out", out, "--binary", "--init-from", st, "--c2", "256", "--c-qk", "32",
-                        "--s1-points", "64", "--s2-points", "32", "--flip-equivariant",
+                        "--out", out, "--binary", "--init-from", st] + widths +
+                       ["--s1-points", "64", "--s2-points", "32", "--flip-equivariant",
                         "--batch-mode", "tuple", "--epochs", "0", "--threads", "2"],
                        check=True, capture_output=True)
         got, want = torch.load(os.path.join(out, "best.pt"))["model"], load_file(st)
