@@ -6,8 +6,12 @@
 //!
 //! Every damaged input must end with exit code 1 and a one-line `error: ...`
 //! message on stderr (nothing on stdout, no output file left behind by
-//! `convert`); none may exit 101 (a panic), die by a signal, or run longer
-//! than 10 s (it is killed then, and that is a failure).
+//! `convert`); none may exit 101 (a panic), die by a signal, or use more
+//! than 10 s of CPU (it is killed then, and that is a failure). On Linux the
+//! limit counts the child's CPU time (`/proc/PID/schedstat`), so a loaded
+//! machine cannot fail a fast run; a wall-clock backstop of 300 s catches a
+//! child that blocks without using CPU. Elsewhere the limit is 10 s of wall
+//! time.
 //!
 //! A blob is protected by its CRC, so every damaged blob is an error. A bit
 //! flip inside the *data* of a cloud or a checkpoint can leave a perfectly
@@ -33,7 +37,18 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+/// CPU time a run may use (wall time where the CPU time cannot be read).
 const TIME_LIMIT: Duration = Duration::from_secs(10);
+/// Wall time a run may take when its CPU time is measured.
+const WALL_BACKSTOP: Duration = Duration::from_secs(300);
+
+/// CPU time used so far by process `pid` (Linux: the first field of
+/// `/proc/PID/schedstat`, nanoseconds on the CPU), or `None`.
+fn cpu_time(pid: u32) -> Option<Duration> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/schedstat")).ok()?;
+    let ns: u64 = s.split_whitespace().next()?.parse().ok()?;
+    Some(Duration::from_nanos(ns))
+}
 const CLOUD: &str = "tests/fixtures/clouds/small_uniform_256.npy";
 
 /// SplitMix64, for reproducible damage.
@@ -84,7 +99,9 @@ struct Outcome {
     stderr: String,
 }
 
-/// Runs `bpt-convert args...`, killing it after [`TIME_LIMIT`] (a failure).
+/// Runs `bpt-convert args...`, killing it after [`TIME_LIMIT`] of CPU time
+/// (or of wall time where that cannot be read), or after [`WALL_BACKSTOP`]:
+/// a failure.
 fn run(case: &str, dir: &Path, args: &[&std::ffi::OsStr]) -> Outcome {
     let (out_path, err_path) = (dir.join("stdout.txt"), dir.join("stderr.txt"));
     let mut child = Command::new(env!("CARGO_BIN_EXE_bpt-convert"))
@@ -99,10 +116,15 @@ fn run(case: &str, dir: &Path, args: &[&std::ffi::OsStr]) -> Outcome {
         if let Some(s) = child.try_wait().unwrap() {
             break s;
         }
-        if start.elapsed() > TIME_LIMIT {
+        let (used, limit, what) = match cpu_time(child.id()) {
+            Some(cpu) if start.elapsed() <= WALL_BACKSTOP => (cpu, TIME_LIMIT, "CPU time"),
+            Some(_) => (start.elapsed(), WALL_BACKSTOP, "wall time"),
+            None => (start.elapsed(), TIME_LIMIT, "wall time"),
+        };
+        if used > limit {
             let _ = child.kill();
             let _ = child.wait();
-            panic!("{case}: still running after {TIME_LIMIT:?} (killed)");
+            panic!("{case}: still running after {limit:?} of {what} (killed)");
         }
         std::thread::sleep(Duration::from_millis(2));
     };
