@@ -39,17 +39,19 @@ use std::time::{Duration, Instant};
 
 /// CPU time a run may use (wall time where the CPU time cannot be read).
 const TIME_LIMIT: Duration = Duration::from_secs(10);
-/// Wall time a run may take when its CPU time is measured.
+/// Wall time any run may take.
 const WALL_BACKSTOP: Duration = Duration::from_secs(300);
+const CLOUD: &str = "tests/fixtures/clouds/small_uniform_256.npy";
 
 /// CPU time used so far by process `pid` (Linux: the first field of
-/// `/proc/PID/schedstat`, nanoseconds on the CPU), or `None`.
+/// `/proc/PID/schedstat`, nanoseconds on the CPU), or `None`. It is the main
+/// thread's time; `describe` and `convert`, the commands run here, are
+/// single-threaded (a multi-threaded one would be caught by the backstop).
 fn cpu_time(pid: u32) -> Option<Duration> {
     let s = std::fs::read_to_string(format!("/proc/{pid}/schedstat")).ok()?;
     let ns: u64 = s.split_whitespace().next()?.parse().ok()?;
     Some(Duration::from_nanos(ns))
 }
-const CLOUD: &str = "tests/fixtures/clouds/small_uniform_256.npy";
 
 /// SplitMix64, for reproducible damage.
 struct Rng(u64);
@@ -116,15 +118,12 @@ fn run(case: &str, dir: &Path, args: &[&std::ffi::OsStr]) -> Outcome {
         if let Some(s) = child.try_wait().unwrap() {
             break s;
         }
-        let (used, limit, what) = match cpu_time(child.id()) {
-            Some(cpu) if start.elapsed() <= WALL_BACKSTOP => (cpu, TIME_LIMIT, "CPU time"),
-            Some(_) => (start.elapsed(), WALL_BACKSTOP, "wall time"),
-            None => (start.elapsed(), TIME_LIMIT, "wall time"),
-        };
-        if used > limit {
+        let wall = start.elapsed();
+        let (used, what) = cpu_time(child.id()).map_or((wall, "wall"), |cpu| (cpu, "CPU"));
+        if used > TIME_LIMIT || wall > WALL_BACKSTOP {
             let _ = child.kill();
             let _ = child.wait();
-            panic!("{case}: still running after {limit:?} of {what} (killed)");
+            panic!("{case}: still running after {used:?} of {what} time, {wall:?} of wall time (killed)");
         }
         std::thread::sleep(Duration::from_millis(2));
     };
