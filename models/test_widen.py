@@ -17,7 +17,12 @@ binary attention is not degenerate, on random clouds:
   comparison can fail);
 * ``widen_fuse(model, 4)`` (c_fuse x 4 and a float head averaging the copies;
   on a model without a head and on one with a head) gives the same
-  descriptors, and a head that sums the copies instead does not.
+  descriptors, and a head that sums the copies instead does not;
+* ``widen_qk(model, 2)`` (c_qk x 2, q_conv scaled by 1 / sqrt 2) gives the
+  same descriptors and the same energy matrices in every SA block, and the
+  same copies without the scaling give energies twice as large. (The energies
+  are compared, not only the descriptors: this small model's binary attention
+  is so sharp that doubling its energy leaves every H(A) as it was.)
 
 Without torch the test is skipped (exit 0 with a message), like test_parity.py.
 """
@@ -63,6 +68,22 @@ def _model(bt, binary, flip, seed, d_out=0):
         bt.make_flip_equivariant(m)
         m = bt.bake(m)
     return m.eval()
+
+
+def _calibrated(model, x):
+    """model with BN running statistics taken from the clouds x (one training-
+    mode pass at momentum 1): with _model's random statistics alone, every
+    token reaches the attention with the same binary pattern (a constant
+    energy matrix), which would leave the attention untested."""
+    import torch
+
+    for mod in model.modules():
+        if isinstance(mod, torch.nn.BatchNorm1d):
+            mod.momentum = 1.0
+    model.train()
+    with torch.no_grad():
+        model(x)
+    return model.eval()
 
 
 def _clouds(n=6, pts=128, seed=1):
@@ -124,6 +145,54 @@ def check_fuse(bt, wd, binary, flip, d_out):
     return err, err_bad
 
 
+def _energies(bt, model, x):
+    """The energy matrix of every SA block (captured from its input x)."""
+    import torch
+
+    inputs = []
+    hooks = [getattr(model.pt_last, f"sa{i}").register_forward_pre_hook(
+        lambda mod, args: inputs.append((mod, args[0]))) for i in range(1, model.cfg.n_sa + 1)]
+    with torch.no_grad():
+        model(x)
+        out = []
+        thr = model.cfg.act_threshold
+        for sa, xi in inputs:
+            if model.binary:
+                q = bt.binary_linear(xi, sa.q_conv, "h", thr, False)
+                b = bt.mean_abs(q, (1, 2), True)
+                qs = bt.bin_sign(q)
+                out.append((b * b) * torch.matmul(qs, qs.transpose(1, 2)))
+            else:
+                q = bt._lin(xi, sa.q_conv)
+                out.append(torch.matmul(q, q.transpose(1, 2)))
+    for h in hooks:
+        h.remove()
+    return out
+
+
+def check_qk(bt, wd, binary, flip):
+    import torch
+
+    x = _clouds()
+    m = _calibrated(_model(bt, binary, flip, seed=21 + 2 * binary + flip), x)
+    w = wd.widen_qk(m, 2).eval()
+    assert w.cfg.c_qk == 2 * m.cfg.c_qk and w.cfg.c2 == m.cfg.c2
+    with torch.no_grad():
+        d0, d1 = m(x), w(x)
+    e0, e1 = _energies(bt, m, x), _energies(bt, w, x)
+    assert all(float(e.std()) > 1e-3 * float(e.abs().max()) for e in e0), "degenerate attention"
+    for i in range(1, w.cfg.n_sa + 1):  # the same copies without the 1 / sqrt 2
+        with torch.no_grad():
+            getattr(w.pt_last, f"sa{i}").q_conv.weight.mul_(2.0 ** 0.5)
+    e_bad = _energies(bt, w, x)
+    tag = f"qk binary={binary} flip={flip}"
+    err = max([_rel(d0, d1)] + [_rel(a, b) for a, b in zip(e0, e1)])
+    err_bad = min(_rel(a, b) for a, b in zip(e0, e_bad))
+    assert err <= 1e-5, f"{tag}: widened differs by {err:.3e}"
+    assert err_bad > 0.5, f"{tag}: unscaled copies' energies too close ({err_bad})"
+    return err, err_bad
+
+
 FUSE_CASES = [(b, f, d) for b in (True, False) for f in (False, True) for d in (0, 24)]
 
 
@@ -142,6 +211,11 @@ def main():
         err, bad = check_fuse(bt, wd, binary, flip, d_out)
         print(f"fuse x4 binary={binary!s:5} flip={flip!s:5} d_out={d_out:2}: rel diff "
               f"{err:.2e}, summed head {bad:.2e}")
+    for binary in (True, False):
+        for flip in (False, True):
+            err, bad = check_qk(bt, wd, binary, flip)
+            print(f"qk x2 binary={binary!s:5} flip={flip!s:5}: rel diff {err:.2e}, "
+                  f"unscaled energies {bad:.2e}")
     print("test_widen: ok")
     return 0
 
@@ -158,6 +232,9 @@ def test_widen():
             check(bt, wd, binary, flip)
     for binary, flip, d_out in FUSE_CASES:
         check_fuse(bt, wd, binary, flip, d_out)
+    for binary in (True, False):
+        for flip in (False, True):
+            check_qk(bt, wd, binary, flip)
 
 
 if __name__ == "__main__":

@@ -136,6 +136,31 @@ def widen_fuse(plain, factor):
     return wide.train(plain.training)
 
 
+def widen_qk(plain, factor):
+    """A new BPT computing what ``plain`` does with c_qk multiplied by
+    ``factor`` (a power of two): every q_conv's rows repeated and its weight
+    scaled by 1 / sqrt(factor). The energy is a sum over the c_qk channels,
+    so the copies multiply it by ``factor``; the scaling divides Q (binary:
+    alpha = mean |W| and mean W scale, sign(W - mean W) does not) and so
+    beta_Q = mean |Q| by sqrt(factor), and beta_Q^2 by ``factor``: the same
+    energy, to float rounding (1 / sqrt 2 is not exact). v_conv, the softmax,
+    the attention step and everything after see the same values."""
+    if factor < 2 or factor & (factor - 1):
+        raise ValueError(f"widening factor {factor}: a power of two >= 2 is needed")
+    cfg = plain.cfg
+    wide_cfg = BPTConfig(**{**cfg.to_dict(), "c_qk": cfg.c_qk * factor})
+    wide = BPT(wide_cfg, binary=plain.binary)
+    scale = 1.0 / float(np.sqrt(factor))
+    sd = {}
+    for k, v in plain.state_dict().items():
+        if k.endswith(("q_conv.weight", "k_conv.weight")):
+            sd[k] = v.repeat(factor, *([1] * (v.dim() - 1))) * scale
+        else:
+            sd[k] = v.clone()
+    wide.load_state_dict(sd)
+    return wide.train(plain.training)
+
+
 WIDENED = ("gather_local_1.conv", "pt_last.", "conv_fuse.0.")
 
 
@@ -160,6 +185,8 @@ def main():
     ap.add_argument("--factor", type=int, default=2, help="a power of two")
     ap.add_argument("--fuse", action="store_true",
                     help="widen c_fuse (and add a float head) instead of c2")
+    ap.add_argument("--qk", action="store_true",
+                    help="widen c_qk (the query/key channels) instead of c2")
     ap.add_argument("--noise", type=float, default=0.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--check", default=None, help="a benchmark dir: compare descriptors")
@@ -178,7 +205,9 @@ def main():
     flip = (any(".parametrizations." in k for k in ck["model"])
             or has_twin_structure(plain.state_dict()))
 
-    wide = (widen_fuse if a.fuse else widen)(plain, a.factor).eval()
+    if a.fuse and a.qk:
+        raise SystemExit("--fuse and --qk: one widening at a time")
+    wide = (widen_fuse if a.fuse else widen_qk if a.qk else widen)(plain, a.factor).eval()
     wide_cfg = wide.cfg
 
     if a.check:
@@ -194,7 +223,9 @@ def main():
               f"over {len(pick)} clouds")
     if a.noise:
         gen = torch.Generator().manual_seed(a.seed)
-        n = add_noise(wide, a.noise, gen, ("conv_fuse.0.",) if a.fuse else WIDENED)
+        qk = tuple(f"pt_last.sa{i}.q_conv." for i in range(1, cfg.n_sa + 1))
+        n = add_noise(wide, a.noise, gen,
+                      ("conv_fuse.0.",) if a.fuse else qk if a.qk else WIDENED)
         print(f"noise {a.noise} x std on {n} weight tensors")
     if flip:
         make_flip_equivariant(wide)  # projects the noise onto the twin structure
@@ -209,7 +240,7 @@ def main():
     torch.save({"model": wide.state_dict(), "cfg": wide_cfg.to_dict(), "binary": binary,
                 "step": 0, "widened_from": os.path.abspath(a.ckpt), "factor": a.factor,
                 "noise": a.noise}, a.out)
-    print(f"wrote {a.out}: c2 {cfg.c2} -> {wide_cfg.c2}, c_qk {wide_cfg.c_qk}, "
+    print(f"wrote {a.out}: c2 {cfg.c2} -> {wide_cfg.c2}, c_qk {cfg.c_qk} -> {wide_cfg.c_qk}, "
           f"c_fuse {cfg.c_fuse} -> {wide_cfg.c_fuse}, d_out {wide_cfg.d_out}, "
           f"{n_par} parameters")
 
