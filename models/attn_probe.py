@@ -1,0 +1,212 @@
+#!/usr/bin/env python3
+"""What the offset attention of a trained BPT does on real inputs: how much of
+each token's attention output R comes from *other* tokens.
+
+    python3 models/attn_probe.py MODEL.safetensors|RUN/last.pt [...] --data /tmp/bench_seed7 [--n 16]
+
+For every SA block, on ``--n`` submaps of the benchmark's test split, in eval
+mode (MODEL.md's computation, as bpt_torch does it):
+
+* binary model: ``R[j] = sum_i V_b[i] A_b[i][j]`` with ``A_b = beta_A H(A >=
+  t)``. Printed: the share of columns j with any ``H(A[i][j]) = 1``, split into
+  i = j (the token itself) and i != j (another token); the share of rows whose
+  best *other* token is tied with a second one; the number of distinct
+  integer energies ``sum_c sign(Q_i c) sign(Q_j c)``; and ``beta_Q^2``.
+* FP model: ``R[j] = sum_i V[i] A[i][j]`` with the column-normalised ``A``.
+  Printed: the mean over columns of ``A[j][j]`` (the token's own weight) and
+  of ``1 - A[j][j]`` (the weight of the other tokens), and the share of columns
+  whose largest entry is another token.
+
+With ``--recall``, the test split's recall@1 (PyTorch eval mode, the
+PointNetVLAD protocol of pnv_dataset.evaluate_recall) as trained and with the
+attention's mixing removed: ``self`` keeps only ``A[j][j]`` (each token's own
+entry of the map, what the binary model's attention keeps in practice),
+``off`` sets ``R = 0``.
+
+Why it matters (docs/MODEL-READING.md, "What the binary attention computes"):
+with ``K = Q`` every binary query has the same norm, so ``Q_i . Q_i = c_qk``
+is the largest energy of row i; at ``t = 0.5`` a column admits at most one
+token (a column sums to 1), and the probe shows which one it is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+import torch
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+from bpt_torch import (ATTN_EPS, _lin, bin_sign, binary_linear, load_exported,  # noqa: E402
+                       mean_abs)
+from export import load_trained  # noqa: E402
+from pnv_dataset import PNVDataset, evaluate_recall  # noqa: E402
+import bpt_torch  # noqa: E402
+
+
+def load(path):
+    if path.endswith(".safetensors"):
+        return load_exported(path).eval()
+    return load_trained(path)[0]
+
+
+@torch.no_grad()
+def probe(model, x):
+    """One dict of figures (percent) per SA block."""
+    cfg = model.cfg
+    inputs = []
+    hooks = [getattr(model.pt_last, f"sa{i}").register_forward_pre_hook(
+        lambda mod, args: inputs.append((mod, args[0]))) for i in range(1, cfg.n_sa + 1)]
+    try:
+        model(x)
+    finally:
+        for h in hooks:
+            h.remove()
+    rows = []
+    for sa, xi in inputs:
+        if model.binary:
+            q = binary_linear(xi, sa.q_conv, "h", cfg.act_threshold, False)
+            beta_q = mean_abs(q, (1, 2), True)
+            qs = bin_sign(q)
+            ip = torch.matmul(qs, qs.transpose(1, 2))  # integer energies
+            e = (beta_q * beta_q) * ip
+        else:
+            q = _lin(xi, sa.q_conv)
+            e = torch.matmul(q, q.transpose(1, 2))
+        z = torch.exp(e - e.max(dim=-1, keepdim=True).values)
+        s = z / z.sum(dim=-1, keepdim=True)
+        a = s / (ATTN_EPS + s.sum(dim=1, keepdim=True))
+        n = a.shape[1]
+        eye = torch.eye(n, dtype=torch.bool)
+        if model.binary:
+            h = a >= cfg.attention_threshold
+            off = ip.masked_fill(eye, float("-inf"))
+            best = off.max(dim=-1, keepdim=True).values
+            rows.append({
+                "columns with a token": 100 * float(h.any(dim=1).float().mean()),
+                "  the token itself": 100 * float(h[:, eye].float().mean()),
+                "  another token": 100 * float((h & ~eye).any(dim=1).float().mean()),
+                "rows with a tied best other token": 100 * float(
+                    ((off == best).sum(dim=-1) > 1).float().mean()),
+                "distinct integer energies": float(torch.unique(ip).numel()),
+                "beta_Q^2": float((beta_q ** 2).mean()),
+            })
+        else:
+            own = a[:, eye]
+            rows.append({
+                "own weight A[j][j]": 100 * float(own.mean()),
+                "other tokens' weight": 100 * float((1 - own).mean()),
+                "columns led by another token": 100 * float(
+                    (a.argmax(dim=1) != torch.arange(n)).float().mean()),
+            })
+    return rows
+
+
+def _fp_forward(mode):
+    """SA.forward of an FP model with the map's off-diagonal entries (``self``)
+    or all of them (``off``) zeroed before R = A^T V."""
+
+    def forward(self, x, binary, thr, attn_thr):
+        q = _lin(x, self.q_conv)
+        v = _lin(x, self.v_conv)
+        e = torch.matmul(q, q.transpose(1, 2))
+        z = torch.exp(e - e.max(dim=-1, keepdim=True).values)
+        s = z / z.sum(dim=-1, keepdim=True)
+        a = s / (ATTN_EPS + s.sum(dim=1, keepdim=True))
+        a = a * torch.eye(a.shape[-1], dtype=a.dtype) if mode == "self" else a * 0
+        r = torch.matmul(a.transpose(1, 2), v)
+        t = _lin(x - r, self.trans_conv)
+        return x + torch.relu(bpt_torch._bn(t, self.after_norm, self.training))
+
+    return forward
+
+
+class Ablate:
+    """Context: every SA block's attention map kept on its diagonal only
+    (``self``) or zeroed (``off``, R = 0); ``trained`` changes nothing. For a
+    binary model it acts on H(A), for an FP model on A."""
+
+    def __init__(self, mode, binary):
+        if mode not in ("trained", "self", "off"):
+            raise ValueError(f"ablation {mode!r}")
+        self.mode, self.binary = mode, binary
+        self.saved = bpt_torch.attention_step, bpt_torch.SA.forward
+
+    def __enter__(self):
+        if self.mode == "trained":
+            return self
+        if self.binary:
+            keep_diag = self.mode == "self"
+            step0 = self.saved[0]
+
+            def step(s, col, a, thr):
+                h = step0(s, col, a, thr)
+                return h * torch.eye(h.shape[-1], dtype=h.dtype) if keep_diag else h * 0
+
+            bpt_torch.attention_step = step
+        else:
+            bpt_torch.SA.forward = _fp_forward(self.mode)
+        return self
+
+    def __exit__(self, *exc):
+        bpt_torch.attention_step, bpt_torch.SA.forward = self.saved
+        return False
+
+
+@torch.no_grad()
+def recall_at_1(model, ds, mode):
+    """Test-split recall@1 of ``ds`` (PyTorch eval mode) under Ablate(mode)."""
+    ents = ds.entries("test")
+    descs, locs = [], []
+    with Ablate(mode, model.binary):
+        for r in ds.runs("test"):
+            sel = [e for e in ents if e.run == r]
+            out = []
+            for s in range(0, len(sel), 32):
+                x = torch.from_numpy(np.stack([ds.load_submap(e.path) for e in sel[s:s + 32]]))
+                out.append(model(x).numpy())
+            descs.append(np.concatenate(out))
+            locs.append(np.array([[e.northing, e.easting] for e in sel]))
+    return evaluate_recall(descs, locs, 25.0)["recall_at_1"]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("models", nargs="+")
+    ap.add_argument("--data", required=True, help="a benchmark directory (its test split)")
+    ap.add_argument("--n", type=int, default=16, help="submaps, evenly spaced")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--attn-threshold", type=float, default=None,
+                    help="binary models: probe H(A >= T) instead of the model's threshold")
+    ap.add_argument("--recall", action="store_true",
+                    help="also recall@1 on the test split: as trained, self-only, off")
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    ds = PNVDataset(a.data)
+    ents = ds.entries("test")
+    pick = np.linspace(0, len(ents) - 1, a.n).astype(int)
+    x = torch.from_numpy(np.stack([ds.load_submap(ents[i].path) for i in pick]))
+    for path in a.models:
+        m = load(path)
+        if a.attn_threshold is not None:
+            m.cfg.attn_threshold = a.attn_threshold
+        kind = "binary" if m.binary else "FP"
+        print(f"{path} ({kind}, c_qk {m.cfg.c_qk}, threshold {m.cfg.attention_threshold}, "
+              f"{a.n} submaps of {a.data}):")
+        for k, r in enumerate(probe(m, x), 1):
+            cells = ", ".join(f"{name.strip()} {v:.1f}" + ("" if "energies" in name or
+                                                          "beta" in name else " %")
+                              for name, v in r.items())
+            print(f"  sa{k}: {cells}")
+        if a.recall:
+            figs = {mode: recall_at_1(m, ds, mode) for mode in ("trained", "self", "off")}
+            print("  recall@1: " + ", ".join(f"{k} {v:.2f} %" for k, v in figs.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

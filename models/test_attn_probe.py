@@ -1,0 +1,123 @@
+#!/usr/bin/env python3
+"""models/attn_probe.py's figures and ablations on a small random BPT.
+
+    python3 models/test_attn_probe.py
+    pytest models/test_attn_probe.py
+
+On test_widen's small models with BN statistics calibrated on the clouds (so
+that the attention is not degenerate), binary and FP:
+
+* ``probe`` gives one row per SA block, its percentages within [0, 100], and
+  for a binary model "itself" and "another" are parts of the columns with a
+  token (at 0.5 a column admits one token, two on an exact tie, which this
+  small model's 8 query bits make common);
+* ``Ablate("off")`` equals an independent way of switching the attention
+  off: a binary model with the threshold 1.01 (``H(A) = 0`` everywhere,
+  since ``A <= 1``), an FP model with ``v_conv`` zeroed (``V = 0``, so ``R =
+  0``); and it changes the descriptors, so the comparison can fail;
+* ``Ablate("self")`` on a binary model whose columns admit only themselves
+  leaves the descriptors as they are; on an FP model it changes them;
+* leaving a context restores the model's computation.
+
+Without torch the test is skipped (exit 0 with a message), like test_parity.py.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _modules():
+    sys.path.insert(0, HERE)
+    from test_ste import _torch
+
+    if _torch() is None:
+        return None
+    import attn_probe
+    import test_widen
+
+    return attn_probe, test_widen
+
+
+def _rel(a, b):
+    return float((a - b).abs().max() / a.abs().max().clamp_min(1e-12))
+
+
+def check(ap, tw, binary):
+    import torch
+
+    bt = ap.bpt_torch
+    x = tw._clouds()
+    m = tw._calibrated(tw._model(bt, binary, False, seed=31 + binary), x)
+    rows = ap.probe(m, x)
+    assert len(rows) == m.cfg.n_sa
+    for r in rows:
+        for k, v in r.items():
+            if "energies" not in k and "beta" not in k:
+                assert 0.0 <= v <= 100.0 + 1e-9, (k, v)
+    with torch.no_grad():
+        d0 = m(x)
+        with ap.Ablate("off", binary):
+            d_off = m(x)
+        with ap.Ablate("self", binary):
+            d_self = m(x)
+        d_back = m(x)
+        if binary:
+            m.cfg.attn_threshold = 1.01
+            d_ref = m(x)
+            m.cfg.attn_threshold = None
+        else:
+            sas = [getattr(m.pt_last, f"sa{i}") for i in range(1, m.cfg.n_sa + 1)]
+            saved = [(sa.v_conv.weight.clone(), sa.v_conv.bias.clone()) for sa in sas]
+            for sa in sas:
+                sa.v_conv.weight.zero_()
+                sa.v_conv.bias.zero_()
+            d_ref = m(x)
+            for sa, (w, b) in zip(sas, saved):
+                sa.v_conv.weight.copy_(w)
+                sa.v_conv.bias.copy_(b)
+    tag = f"binary={binary}"
+    assert torch.equal(d0, d_back), f"{tag}: leaving the context did not restore the model"
+    assert _rel(d_ref, d_off) <= 1e-6, f"{tag}: 'off' differs from R = 0 ({_rel(d_ref, d_off):.2e})"
+    assert _rel(d0, d_off) > 1e-3, f"{tag}: switching the attention off changed nothing"
+    if binary:
+        others = max(r["  another token"] for r in rows)
+        if others == 0.0:
+            assert torch.equal(d0, d_self), f"{tag}: 'self' changed a self-only attention"
+        for r in rows:  # both parts of the columns with a token (a tie admits two)
+            assert r["  the token itself"] <= r["columns with a token"] + 1e-9, r
+            assert r["  another token"] <= r["columns with a token"] + 1e-9, r
+    else:
+        assert _rel(d0, d_self) > 1e-3, f"{tag}: keeping only A[j][j] changed nothing"
+    return rows
+
+
+def main():
+    mods = _modules()
+    if mods is None:
+        print("test_attn_probe: torch not installed, skipped")
+        return 0
+    ap, tw = mods
+    for binary in (True, False):
+        rows = check(ap, tw, binary)
+        print(f"binary={binary!s:5}: sa1 {rows[0]}")
+    print("test_attn_probe: ok")
+    return 0
+
+
+def test_attn_probe():
+    mods = _modules()
+    if mods is None:
+        import pytest
+
+        pytest.skip("torch not installed")
+    ap, tw = mods
+    for binary in (True, False):
+        check(ap, tw, binary)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
