@@ -95,29 +95,28 @@ def check(ap, tw, binary):
     return rows
 
 
-def main():
+def run_all(report=None):
+    """Every check; False without torch. ``report`` gets a line per model."""
     mods = _modules()
     if mods is None:
-        print("test_attn_probe: torch not installed, skipped")
-        return 0
+        return False
     ap, tw = mods
     for binary in (True, False):
         rows = check(ap, tw, binary)
-        print(f"binary={binary!s:5}: sa1 {rows[0]}")
-    print("test_attn_probe: ok")
-    return 0
+        if report is not None:
+            report(f"binary={binary!s:5}: sa1 {rows[0]}")
+    return True
 
 
 def test_attn_probe():
-    mods = _modules()
-    if mods is None:
+    if not run_all():
         import pytest
 
         pytest.skip("torch not installed")
-    ap, tw = mods
-    for binary in (True, False):
-        check(ap, tw, binary)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    if run_all(print):
+        print("test_attn_probe: ok")
+    else:
+        print("test_attn_probe: torch not installed, skipped")
