@@ -41,8 +41,7 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from bpt_torch import (ATTN_EPS, _lin, bin_sign, binary_linear, load_exported,  # noqa: E402
-                       mean_abs)
+from bpt_torch import load_exported  # noqa: E402
 from export import load_trained  # noqa: E402
 from pnv_dataset import PNVDataset, evaluate_recall  # noqa: E402
 import bpt_torch  # noqa: E402
@@ -68,21 +67,11 @@ def probe(model, x):
             h.remove()
     rows = []
     for sa, xi in inputs:
-        if model.binary:
-            q = binary_linear(xi, sa.q_conv, "h", cfg.act_threshold, False)
-            beta_q = mean_abs(q, (1, 2), True)
-            qs = bin_sign(q)
-            ip = torch.matmul(qs, qs.transpose(1, 2))  # integer energies
-            e = (beta_q * beta_q) * ip
-        else:
-            q = _lin(xi, sa.q_conv)
-            e = torch.matmul(q, q.transpose(1, 2))
-        z = torch.exp(e - e.max(dim=-1, keepdim=True).values)
-        s = z / z.sum(dim=-1, keepdim=True)
-        a = s / (ATTN_EPS + s.sum(dim=1, keepdim=True))
+        q, e, _, _, a = sa.attention(xi, model.binary, cfg.act_threshold)
         n = a.shape[1]
         eye = torch.eye(n, dtype=torch.bool)
         if model.binary:
+            ip = torch.matmul(q, q.transpose(1, 2))  # integer energies, c_qk on the diagonal
             h = a >= cfg.attention_threshold
             off = ip.masked_fill(eye, float("-inf"))
             best = off.max(dim=-1, keepdim=True).values
@@ -93,7 +82,7 @@ def probe(model, x):
                 "rows with a tied best other token": 100 * float(
                     ((off == best).sum(dim=-1) > 1).float().mean()),
                 "distinct integer energies": float(torch.unique(ip).numel()),
-                "beta_Q^2": float((beta_q ** 2).mean()),
+                "beta_Q^2": float((e[:, 0, 0] / cfg.c_qk).mean()),
             })
         else:
             own = a[:, eye]
@@ -106,25 +95,6 @@ def probe(model, x):
     return rows
 
 
-def _fp_forward(mode):
-    """SA.forward of an FP model with the map's off-diagonal entries (``self``)
-    or all of them (``off``) zeroed before R = A^T V."""
-
-    def forward(self, x, binary, thr, attn_thr):
-        q = _lin(x, self.q_conv)
-        v = _lin(x, self.v_conv)
-        e = torch.matmul(q, q.transpose(1, 2))
-        z = torch.exp(e - e.max(dim=-1, keepdim=True).values)
-        s = z / z.sum(dim=-1, keepdim=True)
-        a = s / (ATTN_EPS + s.sum(dim=1, keepdim=True))
-        a = a * torch.eye(a.shape[-1], dtype=a.dtype) if mode == "self" else a * 0
-        r = torch.matmul(a.transpose(1, 2), v)
-        t = _lin(x - r, self.trans_conv)
-        return x + torch.relu(bpt_torch._bn(t, self.after_norm, self.training))
-
-    return forward
-
-
 class Ablate:
     """Context: every SA block's attention map kept on its diagonal only
     (``self``) or zeroed (``off``, R = 0); ``trained`` changes nothing. For a
@@ -134,26 +104,21 @@ class Ablate:
         if mode not in ("trained", "self", "off"):
             raise ValueError(f"ablation {mode!r}")
         self.mode, self.binary = mode, binary
-        self.saved = bpt_torch.attention_step, bpt_torch.SA.forward
+        self.saved = bpt_torch.attention_step, bpt_torch.fp_mixing
+
+    def _masked(self, a):
+        return a * torch.eye(a.shape[-1], dtype=a.dtype) if self.mode == "self" else a * 0
 
     def __enter__(self):
-        if self.mode == "trained":
-            return self
-        if self.binary:
-            keep_diag = self.mode == "self"
+        if self.mode != "trained" and self.binary:
             step0 = self.saved[0]
-
-            def step(s, col, a, thr):
-                h = step0(s, col, a, thr)
-                return h * torch.eye(h.shape[-1], dtype=h.dtype) if keep_diag else h * 0
-
-            bpt_torch.attention_step = step
-        else:
-            bpt_torch.SA.forward = _fp_forward(self.mode)
+            bpt_torch.attention_step = lambda s, col, a, thr: self._masked(step0(s, col, a, thr))
+        elif self.mode != "trained":
+            bpt_torch.fp_mixing = self._masked
         return self
 
     def __exit__(self, *exc):
-        bpt_torch.attention_step, bpt_torch.SA.forward = self.saved
+        bpt_torch.attention_step, bpt_torch.fp_mixing = self.saved
         return False
 
 

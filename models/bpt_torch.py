@@ -225,6 +225,13 @@ def attention_step(s, col, a, thr):
     return h + (exact - h).detach()
 
 
+def fp_mixing(a):
+    """The FP attention map as R = A^T V uses it: A itself (a seam that
+    models/attn_probe.py replaces to ablate the mixing, as it replaces
+    attention_step for a binary model)."""
+    return a
+
+
 def mean_abs(x, dims, exact):
     """mean |x| over dims (keepdim). exact: float64 then cast to float32 (eval)."""
     if exact:
@@ -314,23 +321,28 @@ class SA(nn.Module):
         self.trans_conv = nn.Conv1d(c2, c2, 1)
         self.after_norm = nn.BatchNorm1d(c2)
 
-    def forward(self, x, binary, thr, attn_thr):
-        tr = self.training
+    def attention(self, x, binary, thr):
+        """(Q, E, S, col, A): the queries (binary: sign(Q), the energy's
+        integer factors), the energy matrix, its row softmax S, S's column
+        sums and the column-normalised map A."""
         if binary:
-            q = binary_linear(x, self.q_conv, "h", thr, tr)
-            v = binary_linear(x, self.v_conv, "h", thr, tr)
-            beta_q = mean_abs(q, (1, 2), not tr)
-            qs = bin_sign(q)
-            e = (beta_q * beta_q) * torch.matmul(qs, qs.transpose(1, 2))
+            q = binary_linear(x, self.q_conv, "h", thr, self.training)
+            beta_q = mean_abs(q, (1, 2), not self.training)
+            q = bin_sign(q)
+            e = (beta_q * beta_q) * torch.matmul(q, q.transpose(1, 2))
         else:
             q = _lin(x, self.q_conv)
-            v = _lin(x, self.v_conv)
             e = torch.matmul(q, q.transpose(1, 2))
         z = torch.exp(e - e.max(dim=-1, keepdim=True).values)
         s = z / z.sum(dim=-1, keepdim=True)
         col = s.sum(dim=1, keepdim=True)
-        a = s / (ATTN_EPS + col)  # column-normalised
+        return q, e, s, col, s / (ATTN_EPS + col)  # the last: column-normalised
+
+    def forward(self, x, binary, thr, attn_thr):
+        tr = self.training
+        _, _, s, col, a = self.attention(x, binary, thr)
         if binary:
+            v = binary_linear(x, self.v_conv, "h", thr, tr)
             beta_a = mean_abs(a, (1, 2), not tr)
             beta_v = mean_abs(v, (1, 2), not tr)
             ha = attention_step(s, col, a, attn_thr)
@@ -338,7 +350,8 @@ class SA(nn.Module):
             r = (beta_v * beta_a) * torch.matmul(ha.transpose(1, 2), vs)
             t = binary_linear(x - r, self.trans_conv, "sign", thr, tr)
         else:
-            r = torch.matmul(a.transpose(1, 2), v)
+            v = _lin(x, self.v_conv)
+            r = torch.matmul(fp_mixing(a).transpose(1, 2), v)
             t = _lin(x - r, self.trans_conv)
         t = F.relu(_bn(t, self.after_norm, tr))
         return x + t

@@ -15,8 +15,10 @@ that the attention is not degenerate), binary and FP:
   off: a binary model with the threshold 1.01 (``H(A) = 0`` everywhere,
   since ``A <= 1``), an FP model with ``v_conv`` zeroed (``V = 0``, so ``R =
   0``); and it changes the descriptors, so the comparison can fail;
-* ``Ablate("self")`` on a binary model whose columns admit only themselves
-  leaves the descriptors as they are; on an FP model it changes them;
+* inside ``Ablate("self")`` the seam it replaces (``attention_step`` for a
+  binary model, ``fp_mixing`` for an FP one) gives exactly the diagonal of
+  the original's result on a random map, inside ``Ablate("off")`` zeros;
+  on the FP model "self" changes the descriptors;
 * leaving a context restores the model's computation.
 
 Without torch the test is skipped (exit 0 with a message), like test_parity.py.
@@ -83,15 +85,27 @@ def check(ap, tw, binary):
     assert torch.equal(d0, d_back), f"{tag}: leaving the context did not restore the model"
     assert _rel(d_ref, d_off) <= 1e-6, f"{tag}: 'off' differs from R = 0 ({_rel(d_ref, d_off):.2e})"
     assert _rel(d0, d_off) > 1e-3, f"{tag}: switching the attention off changed nothing"
-    if binary:
-        others = max(r["  another token"] for r in rows)
-        if others == 0.0:
-            assert torch.equal(d0, d_self), f"{tag}: 'self' changed a self-only attention"
+    # the seam each ablation replaces, on a random map: "self" keeps exactly
+    # the diagonal of what the model's own step would give, "off" nothing
+    g = torch.Generator().manual_seed(5)
+    s_ = torch.softmax(torch.randn((2, 12, 12), generator=g) * 3, dim=-1)
+    col = s_.sum(dim=1, keepdim=True)
+    a_ = s_ / (bt.ATTN_EPS + col)
+    full = bt.attention_step(s_, col, a_, 0.1) if binary else bt.fp_mixing(a_)
+    eye = torch.eye(12, dtype=torch.bool)
+    for mode in ("self", "off"):
+        with ap.Ablate(mode, binary):
+            got = bt.attention_step(s_, col, a_, 0.1) if binary else bt.fp_mixing(a_)
+        assert torch.equal(got[:, ~eye], torch.zeros_like(got[:, ~eye])), (tag, mode)
+        want = full[:, eye] if mode == "self" else torch.zeros_like(full[:, eye])
+        assert torch.equal(got[:, eye], want), (tag, mode)
+    assert bool((full[:, ~eye] != 0).any()), f"{tag}: the random map has no mixing to remove"
+    if not binary:
+        assert _rel(d0, d_self) > 1e-3, f"{tag}: keeping only A[j][j] changed nothing"
+    else:
         for r in rows:  # both parts of the columns with a token (a tie admits two)
             assert r["  the token itself"] <= r["columns with a token"] + 1e-9, r
             assert r["  another token"] <= r["columns with a token"] + 1e-9, r
-    else:
-        assert _rel(d0, d_self) > 1e-3, f"{tag}: keeping only A[j][j] changed nothing"
     return rows
 
 

@@ -145,8 +145,8 @@ def check_fuse(bt, wd, binary, flip, d_out):
     return err, err_bad
 
 
-def _energies(bt, model, x):
-    """The energy matrix of every SA block (captured from its input x)."""
+def _energies(model, x):
+    """The energy matrix of every SA block (SA.attention on its input x)."""
     import torch
 
     inputs = []
@@ -154,17 +154,7 @@ def _energies(bt, model, x):
         lambda mod, args: inputs.append((mod, args[0]))) for i in range(1, model.cfg.n_sa + 1)]
     with torch.no_grad():
         model(x)
-        out = []
-        thr = model.cfg.act_threshold
-        for sa, xi in inputs:
-            if model.binary:
-                q = bt.binary_linear(xi, sa.q_conv, "h", thr, False)
-                b = bt.mean_abs(q, (1, 2), True)
-                qs = bt.bin_sign(q)
-                out.append((b * b) * torch.matmul(qs, qs.transpose(1, 2)))
-            else:
-                q = bt._lin(xi, sa.q_conv)
-                out.append(torch.matmul(q, q.transpose(1, 2)))
+        out = [sa.attention(xi, model.binary, model.cfg.act_threshold)[1] for sa, xi in inputs]
     for h in hooks:
         h.remove()
     return out
@@ -179,12 +169,12 @@ def check_qk(bt, wd, binary, flip):
     assert w.cfg.c_qk == 2 * m.cfg.c_qk and w.cfg.c2 == m.cfg.c2
     with torch.no_grad():
         d0, d1 = m(x), w(x)
-    e0, e1 = _energies(bt, m, x), _energies(bt, w, x)
+    e0, e1 = _energies(m, x), _energies(w, x)
     assert all(float(e.std()) > 1e-3 * float(e.abs().max()) for e in e0), "degenerate attention"
     for i in range(1, w.cfg.n_sa + 1):  # the same copies without the 1 / sqrt 2
         with torch.no_grad():
             getattr(w.pt_last, f"sa{i}").q_conv.weight.mul_(2.0 ** 0.5)
-    e_bad = _energies(bt, w, x)
+    e_bad = _energies(w, x)
     tag = f"qk binary={binary} flip={flip}"
     err = max([_rel(d0, d1)] + [_rel(a, b) for a, b in zip(e0, e1)])
     err_bad = min(_rel(a, b) for a, b in zip(e0, e_bad))
