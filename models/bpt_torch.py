@@ -50,6 +50,17 @@ ATTN_EPS = 1e-9
 # scaled-up q_conv). Eval (the exported network) does not depend on it.
 WEIGHT_CLIP_ALPHA = 0.0
 
+# How an SA block forms its energy. "shared" is MODEL.md (k_conv shares
+# q_conv's weight, K = Q) and the only variant the runtime computes and
+# export.py writes. The others are experiments outside the contract, for the
+# contract owner's question whether a binary attention that mixes tokens
+# closes the gap to FP (docs/MODEL-READING.md): "own_k", k_conv with a weight
+# of its own (K != Q, energy beta_Q beta_K sign(Q) sign(K)^T); "no_diag",
+# K = Q with each token's own energy left out of its row softmax. Read when a
+# block is built; train.py --attn-variant sets it and its checkpoints record it.
+ATTN_VARIANTS = ("shared", "own_k", "no_diag")
+ATTN_VARIANT = "shared"
+
 
 @dataclass
 class BPTConfig:
@@ -316,7 +327,11 @@ class SA(nn.Module):
         super().__init__()
         self.q_conv = nn.Conv1d(c2, c_qk, 1, bias=False)
         self.k_conv = nn.Conv1d(c2, c_qk, 1, bias=False)
-        self.k_conv.weight = self.q_conv.weight
+        if ATTN_VARIANT not in ATTN_VARIANTS:
+            raise ValueError(f"attention variant {ATTN_VARIANT!r}: not one of {ATTN_VARIANTS}")
+        self.variant = ATTN_VARIANT
+        if self.variant != "own_k":
+            self.k_conv.weight = self.q_conv.weight
         self.v_conv = nn.Conv1d(c2, c2, 1)
         self.trans_conv = nn.Conv1d(c2, c2, 1)
         self.after_norm = nn.BatchNorm1d(c2)
@@ -325,14 +340,24 @@ class SA(nn.Module):
         """(Q, E, S, col, A): the queries (binary: sign(Q), the energy's
         integer factors), the energy matrix, its row softmax S, S's column
         sums and the column-normalised map A."""
+        own_k = self.variant == "own_k"
         if binary:
             q = binary_linear(x, self.q_conv, "h", thr, self.training)
             beta_q = mean_abs(q, (1, 2), not self.training)
             q = bin_sign(q)
-            e = (beta_q * beta_q) * torch.matmul(q, q.transpose(1, 2))
+            if own_k:
+                k = binary_linear(x, self.k_conv, "h", thr, self.training)
+                beta_k = mean_abs(k, (1, 2), not self.training)
+                e = (beta_q * beta_k) * torch.matmul(q, bin_sign(k).transpose(1, 2))
+            else:
+                e = (beta_q * beta_q) * torch.matmul(q, q.transpose(1, 2))
         else:
             q = _lin(x, self.q_conv)
-            e = torch.matmul(q, q.transpose(1, 2))
+            k = _lin(x, self.k_conv) if own_k else q
+            e = torch.matmul(q, k.transpose(1, 2))
+        if self.variant == "no_diag":
+            eye = torch.eye(e.shape[-1], dtype=torch.bool, device=e.device)
+            e = e.masked_fill(eye, float("-inf"))
         z = torch.exp(e - e.max(dim=-1, keepdim=True).values)
         s = z / z.sum(dim=-1, keepdim=True)
         col = s.sum(dim=1, keepdim=True)
@@ -495,6 +520,8 @@ def _flip_plan(model):
         sa = getattr(model.pt_last, f"sa{i}")
         plan += [(sa.q_conv, ("weight",), hid), (sa.v_conv, ("weight", "bias"), hid),
                  (sa.trans_conv, ("weight", "bias"), hid), (sa.after_norm, ("weight", "bias"), hid)]
+        if sa.variant == "own_k":
+            plan.append((sa.k_conv, ("weight",), hid))
     plan.append((model.conv_fuse[0], ("weight",), _SymFuse))
     return plan
 
@@ -534,7 +561,7 @@ def bake(model):
     with torch.no_grad():
         for name in plain.state_dict():
             mod_path, _, leaf = name.rpartition(".")
-            if mod_path.endswith("k_conv"):  # k_conv shares q_conv's weight
+            if mod_path.endswith("k_conv") and ATTN_VARIANT != "own_k":  # K = Q
                 mod_path = mod_path[:-len("k_conv")] + "q_conv"
             mod = model.get_submodule(mod_path)
             sd[name] = getattr(mod, leaf).detach().clone()

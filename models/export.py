@@ -36,12 +36,16 @@ from safetensors.torch import save_file
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
+import bpt_torch  # noqa: E402
 from bpt_torch import (BPT, BPTConfig, _twin, bake, export_state_dict,  # noqa: E402
                        make_flip_equivariant)
 
 
 def load_trained(path):
     ck = torch.load(path, map_location="cpu")
+    # a checkpoint of an experiment outside MODEL.md (train.py --attn-variant)
+    # is built as it was trained; export() refuses it
+    bpt_torch.ATTN_VARIANT = ck.get("attn_variant", "shared")
     cfg = BPTConfig(**ck["cfg"])
     m = BPT(cfg, binary=bool(ck["binary"]))
     if any(".parametrizations." in k for k in ck["model"]):
@@ -69,6 +73,9 @@ def has_twin_structure(sd):
 def export(ckpt, out, bpt=None, precision=None, convert="target/release/bpt-convert",
            s2_points=None, attn_threshold=None):
     model, cfg, ck = load_trained(ckpt)
+    if ck.get("attn_variant", "shared") != "shared":
+        raise SystemExit(f"{ckpt}: attention variant {ck['attn_variant']!r} is outside MODEL.md; "
+                         "the runtime does not compute it, so it is not exported")
     if s2_points:
         # the weights do not depend on the grouping sizes (1x1 convs, attention
         # and max-pool over any number of centroids): the same network, run

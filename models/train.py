@@ -343,6 +343,9 @@ def main(argv=None):
     ap.add_argument("--weight-clip-alpha", type=float, default=0.0,
                     help="weight STE clip max(1, K * alpha) instead of 1 (0 = off; "
                          "bpt_torch.WEIGHT_CLIP_ALPHA)")
+    ap.add_argument("--attn-variant", choices=bpt_torch.ATTN_VARIANTS, default="shared",
+                    help="the energy of the attention: shared = MODEL.md (the only one the "
+                    "runtime computes); own_k, no_diag: experiments outside the contract")
     ap.add_argument("--resume", default=None, help="last.pt to continue from")
     ap.add_argument("--schedule-start", default=None,
                     help="UTC HH:MM the run first started (with --resume: the lr schedule continues)")
@@ -350,6 +353,7 @@ def main(argv=None):
 
     torch.set_num_threads(a.threads)
     bpt_torch.WEIGHT_CLIP_ALPHA = a.weight_clip_alpha
+    bpt_torch.ATTN_VARIANT = a.attn_variant
     torch.manual_seed(a.seed)
     rng = np.random.default_rng(a.seed)
     os.makedirs(a.out, exist_ok=True)
@@ -435,6 +439,9 @@ def main(argv=None):
     step0, best, hist = 0, None, []
     if a.resume:
         ck = torch.load(a.resume)
+        if ck.get("attn_variant", "shared") != a.attn_variant:
+            raise SystemExit(f"--resume {a.resume}: attention variant "
+                             f"{ck.get('attn_variant', 'shared')}, not {a.attn_variant}")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         step0, best, hist = ck["step"], ck.get("best"), ck.get("hist", [])
@@ -478,10 +485,12 @@ def main(argv=None):
         if best is None or key > (best["recall_at_1pct"], best["recall_at_1"]):
             best = dict(rec)
             torch.save({"model": bake(model).state_dict(), "cfg": cfg.to_dict(), "binary": binary,
+                        "attn_variant": a.attn_variant,
                         "step": step, "recall": r}, os.path.join(a.out, "best.pt"))
         log(fh, f"eval {json.dumps(rec)} best {json.dumps(best)}")
         last = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
-                "best": best, "hist": hist, "cfg": cfg.to_dict(), "binary": binary}
+                "best": best, "hist": hist, "cfg": cfg.to_dict(), "binary": binary,
+                "attn_variant": a.attn_variant}
         torch.save(last, os.path.join(a.out, "last.pt"))
         if a.snapshots:
             os.makedirs(os.path.join(a.out, "snap"), exist_ok=True)
