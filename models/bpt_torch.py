@@ -50,16 +50,15 @@ ATTN_EPS = 1e-9
 # scaled-up q_conv). Eval (the exported network) does not depend on it.
 WEIGHT_CLIP_ALPHA = 0.0
 
-# How an SA block forms its energy. "shared" is MODEL.md (k_conv shares
-# q_conv's weight, K = Q) and the only variant the runtime computes and
-# export.py writes. The others are experiments outside the contract, for the
-# contract owner's question whether a binary attention that mixes tokens
-# closes the gap to FP (docs/MODEL-READING.md): "own_k", k_conv with a weight
-# of its own (K != Q, energy beta_Q beta_K sign(Q) sign(K)^T); "no_diag",
-# K = Q with each token's own energy left out of its row softmax. Read when a
-# block is built; train.py --attn-variant sets it and its checkpoints record it.
+# How an SA block forms its energy (BPT(..., attn_variant=)). "shared" is
+# MODEL.md (k_conv shares q_conv's weight, K = Q) and the only variant the
+# runtime computes and export.py writes. The others are experiments outside
+# the contract, for the contract owner's question whether a binary attention
+# that mixes tokens closes the gap to FP (docs/MODEL-READING.md): "own_k",
+# k_conv with a weight of its own (K != Q, energy beta_Q beta_K sign(Q)
+# sign(K)^T); "no_diag", K = Q with each token's own energy left out of its
+# row softmax. train.py --attn-variant sets it and its checkpoints record it.
 ATTN_VARIANTS = ("shared", "own_k", "no_diag")
-ATTN_VARIANT = "shared"
 
 
 @dataclass
@@ -323,13 +322,13 @@ class LocalOp(nn.Module):
 class SA(nn.Module):
     """Offset-attention block (PCT's SA_Layer names)."""
 
-    def __init__(self, c2, c_qk):
+    def __init__(self, c2, c_qk, variant="shared"):
         super().__init__()
         self.q_conv = nn.Conv1d(c2, c_qk, 1, bias=False)
         self.k_conv = nn.Conv1d(c2, c_qk, 1, bias=False)
-        if ATTN_VARIANT not in ATTN_VARIANTS:
-            raise ValueError(f"attention variant {ATTN_VARIANT!r}: not one of {ATTN_VARIANTS}")
-        self.variant = ATTN_VARIANT
+        if variant not in ATTN_VARIANTS:
+            raise ValueError(f"attention variant {variant!r}: not one of {ATTN_VARIANTS}")
+        self.variant = variant
         if self.variant != "own_k":
             self.k_conv.weight = self.q_conv.weight
         self.v_conv = nn.Conv1d(c2, c2, 1)
@@ -383,7 +382,7 @@ class SA(nn.Module):
 
 
 class PtLast(nn.Module):
-    def __init__(self, cfg):
+    def __init__(self, cfg, attn_variant="shared"):
         super().__init__()
         c2 = cfg.c2
         self.conv1 = nn.Conv1d(c2, c2, 1, bias=False)
@@ -391,7 +390,7 @@ class PtLast(nn.Module):
         self.bn1 = nn.BatchNorm1d(c2)
         self.bn2 = nn.BatchNorm1d(c2)
         for i in range(1, cfg.n_sa + 1):
-            self.add_module(f"sa{i}", SA(c2, cfg.c_qk))
+            self.add_module(f"sa{i}", SA(c2, cfg.c_qk, attn_variant))
         self.n_sa = cfg.n_sa
 
     def forward(self, f1, binary, thr, attn_thr):
@@ -410,7 +409,7 @@ class PtLast(nn.Module):
 
 
 class BPT(nn.Module):
-    def __init__(self, cfg: BPTConfig, binary=True):
+    def __init__(self, cfg: BPTConfig, binary=True, attn_variant="shared"):
         super().__init__()
         self.cfg = cfg
         self.binary = binary
@@ -420,7 +419,8 @@ class BPT(nn.Module):
         self.bn2 = nn.BatchNorm1d(cfg.c_emb)
         self.gather_local_0 = LocalOp(2 * cfg.c_emb, cfg.c1)
         self.gather_local_1 = LocalOp(2 * cfg.c1, cfg.c2)
-        self.pt_last = PtLast(cfg)
+        self.pt_last = PtLast(cfg, attn_variant)
+        self.attn_variant = attn_variant
         self.conv_fuse = nn.Sequential(
             nn.Conv1d((cfg.n_sa + 1) * cfg.c2, cfg.c_fuse, 1, bias=False),
             nn.BatchNorm1d(cfg.c_fuse))
@@ -553,7 +553,7 @@ def is_flip_equivariant(model):
 def bake(model):
     """A plain BPT (no parametrizations) computing what ``model`` computes,
     with symmetrized BN statistics; ``model`` itself is left untouched."""
-    plain = BPT(model.cfg, binary=model.binary)
+    plain = BPT(model.cfg, binary=model.binary, attn_variant=model.attn_variant)
     if not is_flip_equivariant(model):
         plain.load_state_dict(model.state_dict())
         return plain.train(model.training)
@@ -561,7 +561,7 @@ def bake(model):
     with torch.no_grad():
         for name in plain.state_dict():
             mod_path, _, leaf = name.rpartition(".")
-            if mod_path.endswith("k_conv") and ATTN_VARIANT != "own_k":  # K = Q
+            if mod_path.endswith("k_conv") and model.attn_variant != "own_k":  # K = Q
                 mod_path = mod_path[:-len("k_conv")] + "q_conv"
             mod = model.get_submodule(mod_path)
             sd[name] = getattr(mod, leaf).detach().clone()

@@ -36,18 +36,16 @@ from safetensors.torch import save_file
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-import bpt_torch  # noqa: E402
 from bpt_torch import (BPT, BPTConfig, _twin, bake, export_state_dict,  # noqa: E402
                        make_flip_equivariant)
 
 
 def load_trained(path):
     ck = torch.load(path, map_location="cpu")
+    cfg = BPTConfig(**ck["cfg"])
     # a checkpoint of an experiment outside MODEL.md (train.py --attn-variant)
     # is built as it was trained; export() refuses it
-    bpt_torch.ATTN_VARIANT = ck.get("attn_variant", "shared")
-    cfg = BPTConfig(**ck["cfg"])
-    m = BPT(cfg, binary=bool(ck["binary"]))
+    m = BPT(cfg, binary=bool(ck["binary"]), attn_variant=ck.get("attn_variant", "shared"))
     if any(".parametrizations." in k for k in ck["model"]):
         # train.py's last.pt of a --flip-equivariant run: the free parameters
         make_flip_equivariant(m)

@@ -353,7 +353,6 @@ def main(argv=None):
 
     torch.set_num_threads(a.threads)
     bpt_torch.WEIGHT_CLIP_ALPHA = a.weight_clip_alpha
-    bpt_torch.ATTN_VARIANT = a.attn_variant
     torch.manual_seed(a.seed)
     rng = np.random.default_rng(a.seed)
     os.makedirs(a.out, exist_ok=True)
@@ -367,7 +366,7 @@ def main(argv=None):
     data = Data(a.data, cfg, os.path.dirname(os.path.abspath(a.out)), fh, a.eval_data)
     log(fh, f"{len(data.usable)} usable training queries of {data.n_train}")
 
-    model = BPT(cfg, binary=binary)
+    model = BPT(cfg, binary=binary, attn_variant=a.attn_variant)
     if a.init_from:
         if a.init_from.endswith(".safetensors"):
             # an exported model (export.py), e.g. the shipped one: its tensors
