@@ -75,15 +75,19 @@ def probe(model, x):
             h = a >= cfg.attention_threshold
             off = ip.masked_fill(eye, float("-inf"))
             best = off.max(dim=-1, keepdim=True).values
-            rows.append({
+            row = {
                 "columns with a token": 100 * float(h.any(dim=1).float().mean()),
                 "  the token itself": 100 * float(h[:, eye].float().mean()),
                 "  another token": 100 * float((h & ~eye).any(dim=1).float().mean()),
-                "rows with a tied best other token": 100 * float(
-                    ((off == best).sum(dim=-1) > 1).float().mean()),
-                "distinct integer energies": float(torch.unique(ip).numel()),
-                "beta_Q^2": float((e[:, 0, 0] / cfg.c_qk).mean()),
-            })
+            }
+            if sa.variant == "shared":  # the energy figures assume K = Q (MODEL.md)
+                row.update({
+                    "rows with a tied best other token": 100 * float(
+                        ((off == best).sum(dim=-1) > 1).float().mean()),
+                    "distinct integer energies": float(torch.unique(ip).numel()),
+                    "beta_Q^2": float((e[:, 0, 0] / cfg.c_qk).mean()),
+                })
+            rows.append(row)
         else:
             own = a[:, eye]
             rows.append({
@@ -149,7 +153,12 @@ def main():
                     help="binary models: probe H(A >= T) instead of the model's threshold")
     ap.add_argument("--recall", action="store_true",
                     help="also recall@1 on the test split: as trained, self-only, off")
+    ap.add_argument("--modes", default="trained,self,off",
+                    help="with --recall: which of trained, self, off (comma-separated)")
     a = ap.parse_args()
+    modes = [x.strip() for x in a.modes.split(",") if x.strip()]
+    if not set(modes) <= {"trained", "self", "off"}:
+        ap.error(f"--modes {a.modes}: each one of trained, self, off")
     torch.set_num_threads(a.threads)
     ds = PNVDataset(a.data)
     ents = ds.entries("test")
@@ -160,7 +169,8 @@ def main():
         if a.attn_threshold is not None:
             m.cfg.attn_threshold = a.attn_threshold
         kind = "binary" if m.binary else "FP"
-        print(f"{path} ({kind}, c_qk {m.cfg.c_qk}, threshold {m.cfg.attention_threshold}, "
+        print(f"{path} ({kind}, attention {m.attn_variant}, c_qk {m.cfg.c_qk}, "
+              f"threshold {m.cfg.attention_threshold}, "
               f"{a.n} submaps of {a.data}):")
         for k, r in enumerate(probe(m, x), 1):
             cells = ", ".join(f"{name.strip()} {v:.1f}" + ("" if "energies" in name or
@@ -168,7 +178,7 @@ def main():
                               for name, v in r.items())
             print(f"  sa{k}: {cells}")
         if a.recall:
-            figs = {mode: recall_at_1(m, ds, mode) for mode in ("trained", "self", "off")}
+            figs = {mode: recall_at_1(m, ds, mode) for mode in modes}
             print("  recall@1: " + ", ".join(f"{k} {v:.2f} %" for k, v in figs.items()))
     return 0
 

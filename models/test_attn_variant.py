@@ -16,6 +16,8 @@ flip-equivariant twin structure), on random clouds:
   comparison can fail);
 * ``no_diag``: every row of S is the softmax of the shared model's energy row
   with its diagonal left out (S[i][i] = 0, the rest renormalised);
+* attn_probe.probe reports only its column figures for a variant, and a
+  ``no_diag`` block never admits the token itself;
 * ``bake`` of a flip-equivariant ``own_k`` model keeps k_conv's own weight;
 * ``export.export`` refuses a checkpoint of a variant (SystemExit), so an
   experiment cannot become a blob the runtime would compute differently.
@@ -146,6 +148,12 @@ def check(bt, tw, binary, flip):
         assert float(s1.diagonal(dim1=1, dim2=2).abs().max()) == 0.0
         assert float((s1.double() - want).abs().max()) < 1e-5
     assert tw._rel(d0, nd(x).detach()) > 1e-3, "no_diag changes the descriptors"
+    if binary:  # attn_probe on a variant: the column figures only; no_diag never admits itself
+        import attn_probe
+
+        for r in attn_probe.probe(nd, x):
+            assert set(r) == {"columns with a token", "  the token itself", "  another token"}, r
+            assert r["  the token itself"] == 0.0, r
     return own
 
 
