@@ -32,18 +32,9 @@ import sys
 import tempfile
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
 
-
-def _modules():
-    sys.path.insert(0, HERE)
-    from test_ste import _torch
-
-    bt = _torch()
-    if bt is None:
-        return None
-    import test_widen
-
-    return bt, test_widen
+import test_widen as tw  # noqa: E402  (its models; torch is imported inside)
 
 
 def _energies(model, x):
@@ -195,10 +186,10 @@ def check_export(bt, own):
 
 
 def run_all(report=None):
-    mods = _modules()
+    mods = tw._modules()  # (bpt_torch, widen), None without torch
     if mods is None:
         return False
-    bt, tw = mods
+    bt = mods[0]
     own = None
     for binary in (True, False):
         for flip in (False, True):
