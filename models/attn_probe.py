@@ -57,16 +57,8 @@ def load(path):
 def probe(model, x):
     """One dict of figures (percent) per SA block."""
     cfg = model.cfg
-    inputs = []
-    hooks = [getattr(model.pt_last, f"sa{i}").register_forward_pre_hook(
-        lambda mod, args: inputs.append((mod, args[0]))) for i in range(1, cfg.n_sa + 1)]
-    try:
-        model(x)
-    finally:
-        for h in hooks:
-            h.remove()
     rows = []
-    for sa, xi in inputs:
+    for sa, xi in bpt_torch.sa_inputs(model, x):
         q, e, _, _, a = sa.attention(xi, model.binary, cfg.act_threshold)
         n = a.shape[1]
         eye = torch.eye(n, dtype=torch.bool)

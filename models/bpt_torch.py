@@ -550,6 +550,22 @@ def is_flip_equivariant(model):
     return parametrize.is_parametrized(model.conv1)
 
 
+@torch.no_grad()
+def sa_inputs(model, x):
+    """[(block, its input)] for every SA block of model on the clouds x (one
+    forward pass in model's current mode), for looking inside the attention:
+    ``block.attention(input, ...)`` is what the block computed."""
+    inputs = []
+    hooks = [getattr(model.pt_last, f"sa{i}").register_forward_pre_hook(
+        lambda mod, args: inputs.append((mod, args[0]))) for i in range(1, model.cfg.n_sa + 1)]
+    try:
+        model(x)
+    finally:
+        for h in hooks:
+            h.remove()
+    return inputs
+
+
 def bake(model):
     """A plain BPT (no parametrizations) computing what ``model`` computes,
     with symmetrized BN statistics; ``model`` itself is left untouched."""

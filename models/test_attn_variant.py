@@ -37,23 +37,15 @@ sys.path.insert(0, HERE)
 import test_widen as tw  # noqa: E402  (its models; torch is imported inside)
 
 
-def _energies(model, x):
-    """Per SA block, (E, S) of model on the clouds x (eval mode)."""
+def _blocks(bt, model, x):
+    """Per SA block, (block, its input, E, S) of model on the clouds x (eval mode)."""
     import torch
 
-    out, hooks = [], []
-    for i in range(1, model.cfg.n_sa + 1):
-        sa = getattr(model.pt_last, f"sa{i}")
-
-        def pre(mod, args):
-            _, e, s, _, _ = mod.attention(args[0], args[1], args[2])
-            out.append((e, s))
-
-        hooks.append(sa.register_forward_pre_hook(pre))
+    out = []
     with torch.no_grad():
-        model(x)
-    for h in hooks:
-        h.remove()
+        for sa, xi in bt.sa_inputs(model, x):
+            _, e, s, _, _ = sa.attention(xi, model.binary, model.cfg.act_threshold)
+            out.append((sa, xi, e, s))
     return out
 
 
@@ -67,10 +59,7 @@ def _with_q(bt, model, conv):
     """A shared copy of model whose every q_conv is ``conv(sa)``'s weight."""
     import torch
 
-    m = _variant(bt, model, "shared") if model.attn_variant != "shared" else None
-    if m is None:
-        m = bt.BPT(model.cfg, binary=model.binary)
-        m.load_state_dict(model.state_dict())
+    m = _variant(bt, model, "shared")
     with torch.no_grad():
         for i in range(1, model.cfg.n_sa + 1):
             src = conv(getattr(model.pt_last, f"sa{i}"))
@@ -87,7 +76,7 @@ def check(bt, tw, binary, flip):
 
     own = _variant(bt, base, "own_k")
     assert tw._rel(d0, own(x).detach()) == 0.0, "own_k with k_conv = q_conv is the shared model"
-    for (e0, _), (e1, _) in zip(_energies(base, x), _energies(own, x)):
+    for (_, _, e0, _), (_, _, e1, _) in zip(_blocks(bt, base, x), _blocks(bt, own, x)):
         assert torch.equal(e0, e1)
 
     with torch.no_grad():
@@ -97,8 +86,7 @@ def check(bt, tw, binary, flip):
     assert tw._rel(d0, own(x).detach()) > 1e-3, "a k_conv of its own changes the descriptors"
     qm = _with_q(bt, own, lambda sa: sa.q_conv)
     km = _with_q(bt, own, lambda sa: sa.k_conv)
-    for i, (eo, _) in enumerate(_energies(own, x), 1):
-        xin = _block_input(own, x, i)
+    for i, (_, xin, eo, _) in enumerate(_blocks(bt, own, x), 1):
         saq = getattr(qm.pt_last, f"sa{i}")
         sak = getattr(km.pt_last, f"sa{i}")
         with torch.no_grad():
@@ -117,7 +105,6 @@ def check(bt, tw, binary, flip):
 
     if flip:
         twin = _variant(bt, own, "own_k").train()
-        twin.load_state_dict(own.state_dict())
         bt.make_flip_equivariant(twin)
         baked = bt.bake(twin).eval()
         assert baked.attn_variant == "own_k"
@@ -127,10 +114,10 @@ def check(bt, tw, binary, flip):
             assert not torch.equal(a, getattr(baked.pt_last, f"sa{i}").q_conv.weight)
 
     nd = _variant(bt, base, "no_diag")
-    for i, (_, s1) in enumerate(_energies(nd, x), 1):
+    for i, (_, xin, _, s1) in enumerate(_blocks(bt, nd, x), 1):
         with torch.no_grad():  # the shared block's energy on the variant's input to it
             _, e0, _, _, _ = getattr(base.pt_last, f"sa{i}").attention(
-                _block_input(nd, x, i), binary, base.cfg.act_threshold)
+                xin, binary, base.cfg.act_threshold)
         n = e0.shape[-1]
         eye = torch.eye(n, dtype=torch.bool)
         z = torch.exp(e0.double() - e0.double().masked_fill(eye, -1e300).max(-1, keepdim=True).values)
@@ -146,23 +133,6 @@ def check(bt, tw, binary, flip):
             assert set(r) == {"columns with a token", "  the token itself", "  another token"}, r
             assert r["  the token itself"] == 0.0, r
     return own
-
-
-def _block_input(model, x, i):
-    """The input of SA block i of model on the clouds x (eval mode)."""
-    import torch
-
-    got = {}
-    sa = getattr(model.pt_last, f"sa{i}")
-
-    def pre(mod, args):  # returns None: the block's arguments stay as they are
-        got.setdefault("x", args[0])
-
-    h = sa.register_forward_pre_hook(pre)
-    with torch.no_grad():
-        model(x)
-    h.remove()
-    return got["x"]
 
 
 def check_export(bt, own):

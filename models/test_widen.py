@@ -149,15 +149,11 @@ def _energies(model, x):
     """The energy matrix of every SA block (SA.attention on its input x)."""
     import torch
 
-    inputs = []
-    hooks = [getattr(model.pt_last, f"sa{i}").register_forward_pre_hook(
-        lambda mod, args: inputs.append((mod, args[0]))) for i in range(1, model.cfg.n_sa + 1)]
+    import bpt_torch
+
     with torch.no_grad():
-        model(x)
-        out = [sa.attention(xi, model.binary, model.cfg.act_threshold)[1] for sa, xi in inputs]
-    for h in hooks:
-        h.remove()
-    return out
+        return [sa.attention(xi, model.binary, model.cfg.act_threshold)[1]
+                for sa, xi in bpt_torch.sa_inputs(model, x)]
 
 
 def check_qk(bt, wd, binary, flip):
