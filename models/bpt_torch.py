@@ -13,7 +13,8 @@ of the forward pass, per cloud), with straight-through estimators in training:
 
 * weights: identity gradient to the latent weight where ``|W - mu| <= 1``
   (training option: ``max(1, WEIGHT_CLIP_ALPHA * alpha)``, see below);
-* ``sign``: gradient passed where ``|x| <= 1``;
+* ``sign``: gradient passed where ``|x| <= 1`` (training option for activations:
+  ``max(1, ACT_CLIP_BETA * mean |x|)``, see below);
 * ``H(x >= t)``: gradient passed where ``0 <= x <= 1`` (the clip range).
 
 ``alpha`` and ``beta`` carry their own (exact) gradients.
@@ -49,6 +50,14 @@ ATTN_EPS = 1e-9
 # clip of 1, which freezes latent weights of a layer whose alpha is near 1 (the
 # scaled-up q_conv). Eval (the exported network) does not depend on it.
 WEIGHT_CLIP_ALPHA = 0.0
+
+# Training only (train.py --act-clip-beta): the sign STE of an activation (the
+# queries Q, the values V, trans_conv's input x - R) passes the gradient where
+# |x| <= max(1, ACT_CLIP_BETA * mean |x|) of the batch instead of |x| <= 1.
+# sign(x) does not depend on x's scale, but a clip of 1 does: v8's sa3/sa4 have
+# mean |V| of 3.5-3.8 and pass the gradient to 15 % of V, 23 % of Q. 0 keeps the
+# plain clip. Eval does not depend on it.
+ACT_CLIP_BETA = 0.0
 
 # How an SA block forms its energy (BPT(..., attn_variant=)). "shared" is
 # MODEL.md (k_conv shares q_conv's weight, K = Q) and the only variant the
@@ -219,6 +228,13 @@ def bin_sign(x, clip=1.0):
     return _SignSTE.apply(x, clip)
 
 
+def act_sign(x):
+    """bin_sign of an activation, with ACT_CLIP_BETA's clip in training."""
+    if ACT_CLIP_BETA <= 0 or not x.requires_grad:
+        return bin_sign(x)
+    return bin_sign(x, max(1.0, ACT_CLIP_BETA * float(x.detach().abs().mean())))
+
+
 def bin_step(x, t, lo=0.0, hi=1.0):
     return _StepSTE.apply(x, t, lo, hi)
 
@@ -286,7 +302,7 @@ def binary_linear(x, conv, binarizer, thr, training):
     exact = not training
     alpha, wb = binary_weight(conv.weight[:, :, 0], exact)
     beta = mean_abs(x, (1, 2), exact)  # per cloud, (B, 1, 1)
-    xb = bin_sign(x) if binarizer == "sign" else bin_step(x, thr)
+    xb = act_sign(x) if binarizer == "sign" else bin_step(x, thr)
     acc = torch.matmul(xb, wb.t())
     y = (alpha * beta) * acc
     if conv.bias is not None:
@@ -343,11 +359,11 @@ class SA(nn.Module):
         if binary:
             q = binary_linear(x, self.q_conv, "h", thr, self.training)
             beta_q = mean_abs(q, (1, 2), not self.training)
-            q = bin_sign(q)
+            q = act_sign(q)
             if own_k:
                 k = binary_linear(x, self.k_conv, "h", thr, self.training)
                 beta_k = mean_abs(k, (1, 2), not self.training)
-                e = (beta_q * beta_k) * torch.matmul(q, bin_sign(k).transpose(1, 2))
+                e = (beta_q * beta_k) * torch.matmul(q, act_sign(k).transpose(1, 2))
             else:
                 e = (beta_q * beta_q) * torch.matmul(q, q.transpose(1, 2))
         else:
@@ -370,7 +386,7 @@ class SA(nn.Module):
             beta_a = mean_abs(a, (1, 2), not tr)
             beta_v = mean_abs(v, (1, 2), not tr)
             ha = attention_step(s, col, a, attn_thr)
-            vs = bin_sign(v)
+            vs = act_sign(v)
             r = (beta_v * beta_a) * torch.matmul(ha.transpose(1, 2), vs)
             t = binary_linear(x - r, self.trans_conv, "sign", thr, tr)
         else:

@@ -13,7 +13,10 @@ Checks the gradients the binarizers pass in training:
   (a latent weight at ``|W - mu| = 1.8`` gets no gradient of its own) and
   ``max(1, K alpha)`` with ``K > 0`` (the same weight gets the full
   straight-through gradient when ``K alpha >= 1.8``); the forward value and the
-  exact (eval) path do not depend on ``K``.
+  exact (eval) path do not depend on ``K``;
+* ``act_sign``: an activation's sign STE clip is 1 with ``ACT_CLIP_BETA = 0``
+  and ``max(1, K mean |x|)`` with ``K > 0``; the forward value does not depend
+  on ``K``.
 
 Without torch the test is skipped (exit 0 with a message), like test_parity.py.
 """
@@ -115,12 +118,47 @@ def check_weight_clip(bt):
     assert torch.equal(g_small, g0), (g_small, g0)
 
 
+def act_grad(bt, x0, k):
+    old = bt.ACT_CLIP_BETA
+    bt.ACT_CLIP_BETA = k
+    try:
+        x = x0.clone().requires_grad_(True)
+        y = bt.act_sign(x)
+        y.backward(_upstream())
+        return y.detach(), x.grad.clone()
+    finally:
+        bt.ACT_CLIP_BETA = old
+
+
+def check_act_clip(bt):
+    import torch
+
+    # mean |x| = 10 / 6; K = 1.5 gives a clip of 2.5: the entry at 2.0 gets
+    # its gradient, the ones at |3| still do not
+    x0 = torch.tensor([[3.0, -3.0, 0.5, -0.5, 2.0, -1.0]])
+    u = _upstream()
+    y0, g0 = act_grad(bt, x0, 0.0)
+    y1, g1 = act_grad(bt, x0, 1.5)
+    assert torch.equal(y0, y1) and torch.equal(y0, bt.bin_sign(x0)), (y0, y1)
+    assert torch.equal(g0, u * torch.tensor([[0.0, 0, 1, 1, 0, 1]])), g0
+    assert torch.equal(g1, u * torch.tensor([[0.0, 0, 1, 1, 1, 1]])), g1
+    # K * mean |x| below 1 keeps the clip of 1; without a gradient it is off
+    _, g_small = act_grad(bt, x0 / 4, 1.5)
+    assert torch.equal(g_small, u), g_small
+    old = bt.ACT_CLIP_BETA
+    bt.ACT_CLIP_BETA = 1.5
+    try:
+        assert torch.equal(bt.act_sign(x0), y0)
+    finally:
+        bt.ACT_CLIP_BETA = old
+
+
 def main():
     bt = _torch()
     if bt is None:
         print("test_ste: torch not installed, skipped")
         return 0
-    for f in (check_sign, check_step, check_weight_clip):
+    for f in (check_sign, check_step, check_weight_clip, check_act_clip):
         f(bt)
         print(f"test_ste: {f.__name__} ok")
     return 0
@@ -136,6 +174,12 @@ def test_step():
     bt = _torch()
     if bt is not None:
         check_step(bt)
+
+
+def test_act_clip():
+    bt = _torch()
+    if bt is not None:
+        check_act_clip(bt)
 
 
 def test_weight_clip():

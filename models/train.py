@@ -343,6 +343,9 @@ def main(argv=None):
     ap.add_argument("--weight-clip-alpha", type=float, default=0.0,
                     help="weight STE clip max(1, K * alpha) instead of 1 (0 = off; "
                          "bpt_torch.WEIGHT_CLIP_ALPHA)")
+    ap.add_argument("--act-clip-beta", type=float, default=0.0,
+                    help="activation sign STE clip max(1, K * mean|x|) instead of 1 (0 = off; "
+                         "bpt_torch.ACT_CLIP_BETA)")
     ap.add_argument("--attn-variant", choices=bpt_torch.ATTN_VARIANTS, default="shared",
                     help="the energy of the attention: shared = MODEL.md (the only one the "
                     "runtime computes); own_k, no_diag: experiments outside the contract")
@@ -353,6 +356,7 @@ def main(argv=None):
 
     torch.set_num_threads(a.threads)
     bpt_torch.WEIGHT_CLIP_ALPHA = a.weight_clip_alpha
+    bpt_torch.ACT_CLIP_BETA = a.act_clip_beta
     torch.manual_seed(a.seed)
     rng = np.random.default_rng(a.seed)
     os.makedirs(a.out, exist_ok=True)
