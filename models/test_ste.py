@@ -16,7 +16,9 @@ Checks the gradients the binarizers pass in training:
   exact (eval) path do not depend on ``K``;
 * ``act_sign``: an activation's sign STE clip is 1 with ``ACT_CLIP_BETA = 0``
   and ``max(1, K mean |x|)`` with ``K > 0``; the forward value does not depend
-  on ``K``.
+  on ``K``;
+* ``ste_probe.clip_shares``: one record per binarized activation, in the order
+  of ``ste_probe.labels``.
 
 Without torch the test is skipped (exit 0 with a message), like test_parity.py.
 """
@@ -153,12 +155,36 @@ def check_act_clip(bt):
         bt.ACT_CLIP_BETA = old
 
 
+def check_probe(bt):
+    """models/ste_probe.py sees one record per binarized activation, of the
+    kind its label says, and K only moves the sign records' shares."""
+    import torch
+
+    import ste_probe
+
+    torch.manual_seed(0)
+    cfg = bt.BPTConfig(c_emb=8, s1_points=32, s1_k=8, c1=16, s2_points=16, s2_k=8, c2=16,
+                       n_sa=2, c_qk=4, c_fuse=32, d_out=0)
+    m = bt.BPT(cfg, binary=True)
+    x = torch.rand(2, 256, 3) * 2 - 1
+    rec0 = ste_probe.clip_shares(m, x, 0.0)
+    rec3 = ste_probe.clip_shares(m, x, 3.0)
+    names = ste_probe.labels(cfg.n_sa)
+    assert len(rec0) == len(names) == 2 + 6 * cfg.n_sa + 1, (len(rec0), len(names))
+    for name, r0, r3 in zip(names, rec0, rec3):
+        assert name.endswith("(sign)") == (r0["kind"] == "sign"), (name, r0)
+        assert 0.0 <= r0["in_clip"] <= r3["in_clip"] <= 1.0, (name, r0, r3)
+        if r0["kind"] == "H":
+            assert r0 == r3, (name, r0, r3)
+    assert bt.bin_sign.__name__ == "bin_sign" and bt.bin_step.__name__ == "bin_step"
+
+
 def main():
     bt = _torch()
     if bt is None:
         print("test_ste: torch not installed, skipped")
         return 0
-    for f in (check_sign, check_step, check_weight_clip, check_act_clip):
+    for f in (check_sign, check_step, check_weight_clip, check_act_clip, check_probe):
         f(bt)
         print(f"test_ste: {f.__name__} ok")
     return 0
@@ -180,6 +206,12 @@ def test_act_clip():
     bt = _torch()
     if bt is not None:
         check_act_clip(bt)
+
+
+def test_probe():
+    bt = _torch()
+    if bt is not None:
+        check_probe(bt)
 
 
 def test_weight_clip():

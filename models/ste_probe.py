@@ -1,0 +1,104 @@
+#!/usr/bin/env python3
+"""How much of each binarizer's input the straight-through gradient reaches.
+
+    python3 models/ste_probe.py MODEL.safetensors|RUN/last.pt [...] --data /tmp/bench_seed7 [--n 8] [--act-clip-beta K]
+
+In eval mode on ``--n`` submaps of the benchmark's test split, for every
+binarized activation of the transformer (in the order the network computes
+them), prints ``mean |x|`` and the share of the input inside the STE's clip
+range, where training passes a gradient (models/bpt_torch.py):
+
+* ``sign``: ``|x| <= 1``, or ``max(1, K mean |x|)`` with ``--act-clip-beta K``
+  (train.py's option of the same name);
+* ``H(x >= t)``: ``0 <= x <= 1``; for ``H`` also the share of ones.
+
+Why (models/train_logs/aclip.prereg.txt): ``sign(x)`` does not depend on x's
+scale, the plain clip of 1 does, so a layer whose output grows (v8's later
+``v_conv``) passes its gradient to fewer and fewer of its outputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+import torch
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+import bpt_torch  # noqa: E402
+from attn_probe import load  # noqa: E402
+from pnv_dataset import PNVDataset  # noqa: E402
+
+
+def labels(n_sa):
+    """The binarized activations of one forward pass, in the order computed."""
+    out = ["pt_last.conv1 in (H)", "pt_last.conv2 in (H)"]
+    for i in range(1, n_sa + 1):
+        out += [f"sa{i}.q_conv in (H)", f"sa{i} Q (sign)", f"sa{i}.v_conv in (H)",
+                f"sa{i} A (H)", f"sa{i} V (sign)", f"sa{i}.trans_conv in x-R (sign)"]
+    return out + ["conv_fuse in Z (H)"]
+
+
+@torch.no_grad()
+def clip_shares(model, x, k=0.0):
+    """One dict per binarized activation: kind, mean |x|, share in the clip
+    (with the activation clip max(1, k mean|x|) for sign), share of ones (H)."""
+    rec = []
+    sign0, step0 = bpt_torch.bin_sign, bpt_torch.bin_step
+
+    def sign(v, clip=1.0):
+        a = v.detach().abs()
+        m = float(a.mean())
+        c = max(1.0, k * m) if k > 0 else 1.0
+        rec.append({"kind": "sign", "mean_abs": m, "in_clip": float((a <= c).float().mean())})
+        return sign0(v, clip)
+
+    def step(v, t, lo=0.0, hi=1.0):
+        d = v.detach()
+        rec.append({"kind": "H", "mean_abs": float(d.abs().mean()),
+                    "in_clip": float(((d >= lo) & (d <= hi)).float().mean()),
+                    "ones": float((d >= t).float().mean())})
+        return step0(v, t, lo, hi)
+
+    bpt_torch.bin_sign, bpt_torch.bin_step = sign, step
+    try:
+        model.eval()(x)
+    finally:
+        bpt_torch.bin_sign, bpt_torch.bin_step = sign0, step0
+    return rec
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("models", nargs="+")
+    ap.add_argument("--data", required=True, help="a benchmark directory (its test split)")
+    ap.add_argument("--n", type=int, default=8, help="submaps, evenly spaced")
+    ap.add_argument("--act-clip-beta", type=float, default=0.0)
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    ds = PNVDataset(a.data)
+    ents = ds.entries("test")
+    pick = np.linspace(0, len(ents) - 1, a.n).astype(int)
+    x = torch.from_numpy(np.stack([ds.load_submap(ents[i].path) for i in pick]))
+    for path in a.models:
+        m = load(path)
+        if not m.binary:
+            print(f"{path}: not a binary model")
+            continue
+        rec = clip_shares(m, x, a.act_clip_beta)
+        print(f"{path} ({a.n} submaps of {a.data}, activation clip "
+              f"{'max(1, %g mean|x|)' % a.act_clip_beta if a.act_clip_beta > 0 else '1'}):")
+        for name, r in zip(labels(m.cfg.n_sa), rec):
+            ones = f", ones {100 * r['ones']:.1f} %" if "ones" in r else ""
+            print(f"  {name:32s} mean|x| {r['mean_abs']:.3f}, gradient reaches "
+                  f"{100 * r['in_clip']:.1f} %{ones}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
