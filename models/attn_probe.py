@@ -53,6 +53,13 @@ def load(path):
     return load_trained(path)[0]
 
 
+def test_submaps(ds, n):
+    """n submaps of ds's test split, evenly spaced, as one (n, N, 3) tensor."""
+    ents = ds.entries("test")
+    pick = np.linspace(0, len(ents) - 1, n).astype(int)
+    return torch.from_numpy(np.stack([ds.load_submap(ents[i].path) for i in pick]))
+
+
 @torch.no_grad()
 def probe(model, x):
     """One dict of figures (percent) per SA block."""
@@ -153,9 +160,7 @@ def main():
         ap.error(f"--modes {a.modes}: each one of trained, self, off")
     torch.set_num_threads(a.threads)
     ds = PNVDataset(a.data)
-    ents = ds.entries("test")
-    pick = np.linspace(0, len(ents) - 1, a.n).astype(int)
-    x = torch.from_numpy(np.stack([ds.load_submap(ents[i].path) for i in pick]))
+    x = test_submaps(ds, a.n)
     for path in a.models:
         m = load(path)
         if a.attn_threshold is not None:

@@ -23,14 +23,13 @@ import argparse
 import os
 import sys
 
-import numpy as np
 import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 import bpt_torch  # noqa: E402
-from attn_probe import load  # noqa: E402
+from attn_probe import load, test_submaps  # noqa: E402
 from pnv_dataset import PNVDataset  # noqa: E402
 
 
@@ -81,10 +80,7 @@ def main():
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    ds = PNVDataset(a.data)
-    ents = ds.entries("test")
-    pick = np.linspace(0, len(ents) - 1, a.n).astype(int)
-    x = torch.from_numpy(np.stack([ds.load_submap(ents[i].path) for i in pick]))
+    x = test_submaps(PNVDataset(a.data), a.n)
     for path in a.models:
         m = load(path)
         if not m.binary:
