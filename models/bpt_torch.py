@@ -228,11 +228,16 @@ def bin_sign(x, clip=1.0):
     return _SignSTE.apply(x, clip)
 
 
+def act_clip(mean_abs, k):
+    """The activation sign STE's clip: max(1, k mean |x|), or 1 with k <= 0."""
+    return max(1.0, k * mean_abs) if k > 0 else 1.0
+
+
 def act_sign(x):
     """bin_sign of an activation, with ACT_CLIP_BETA's clip in training."""
     if ACT_CLIP_BETA <= 0 or not x.requires_grad:
         return bin_sign(x)
-    return bin_sign(x, max(1.0, ACT_CLIP_BETA * float(x.detach().abs().mean())))
+    return bin_sign(x, act_clip(float(x.detach().abs().mean()), ACT_CLIP_BETA))
 
 
 def bin_step(x, t, lo=0.0, hi=1.0):

@@ -52,7 +52,7 @@ def clip_shares(model, x, k=0.0):
     def sign(v, clip=1.0):
         a = v.detach().abs()
         m = float(a.mean())
-        c = max(1.0, k * m) if k > 0 else 1.0
+        c = bpt_torch.act_clip(m, k)
         rec.append({"kind": "sign", "mean_abs": m, "in_clip": float((a <= c).float().mean())})
         return sign0(v, clip)
 

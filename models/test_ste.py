@@ -157,25 +157,28 @@ def check_act_clip(bt):
 
 def check_probe(bt):
     """models/ste_probe.py sees one record per binarized activation, of the
-    kind its label says, and K only moves the sign records' shares."""
+    kind its label says; K moves the share of exactly the sign records whose
+    mean |x| is above 1 (on the shipped model, which has such records)."""
     import torch
 
     import ste_probe
 
     torch.manual_seed(0)
-    cfg = bt.BPTConfig(c_emb=8, s1_points=32, s1_k=8, c1=16, s2_points=16, s2_k=8, c2=16,
-                       n_sa=2, c_qk=4, c_fuse=32, d_out=0)
-    m = bt.BPT(cfg, binary=True)
-    x = torch.rand(2, 256, 3) * 2 - 1
+    m = bt.load_exported(os.path.join(HERE, "default.safetensors"))
+    x = torch.rand(1, 4096, 3) * 2 - 1
     rec0 = ste_probe.clip_shares(m, x, 0.0)
-    rec3 = ste_probe.clip_shares(m, x, 3.0)
-    names = ste_probe.labels(cfg.n_sa)
-    assert len(rec0) == len(names) == 2 + 6 * cfg.n_sa + 1, (len(rec0), len(names))
-    for name, r0, r3 in zip(names, rec0, rec3):
+    rec1 = ste_probe.clip_shares(m, x, 1.0)
+    names = ste_probe.labels(m.cfg.n_sa)
+    assert len(rec0) == len(names) == 2 + 6 * m.cfg.n_sa + 1, (len(rec0), len(names))
+    wide = 0
+    for name, r0, r1 in zip(names, rec0, rec1):
         assert name.endswith("(sign)") == (r0["kind"] == "sign"), (name, r0)
-        assert 0.0 <= r0["in_clip"] <= r3["in_clip"] <= 1.0, (name, r0, r3)
-        if r0["kind"] == "H":
-            assert r0 == r3, (name, r0, r3)
+        if r0["kind"] == "sign" and r0["mean_abs"] > 1.0:
+            assert r0["in_clip"] < r1["in_clip"], (name, r0, r1)
+            wide += 1
+        else:
+            assert r0 == r1, (name, r0, r1)
+    assert wide >= 4, wide
     assert bt.bin_sign.__name__ == "bin_sign" and bt.bin_step.__name__ == "bin_step"
 
 
