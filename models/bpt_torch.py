@@ -66,8 +66,16 @@ ACT_CLIP_BETA = 0.0
 # that mixes tokens closes the gap to FP (docs/MODEL-READING.md): "own_k",
 # k_conv with a weight of its own (K != Q, energy beta_Q beta_K sign(Q)
 # sign(K)^T); "no_diag", K = Q with each token's own energy left out of its
-# row softmax. train.py --attn-variant sets it and its checkpoints record it.
-ATTN_VARIANTS = ("shared", "own_k", "no_diag")
+# row softmax. Two more locate the binary model's gap to FP (both with K = Q):
+# "real_attn", a binary model whose attention is computed in real numbers (Q and
+# V are the binary linears' outputs, not their signs; E = Q Q^T, A as in FP, R
+# = A^T V; every binary linear stays binary), and "binary_map", an FP model
+# whose attention map alone is binarized as MODEL.md does it (A_b = beta_A
+# H(A >= t), R = A_b^T V with V real). train.py --attn-variant sets it and its
+# checkpoints record it.
+ATTN_VARIANTS = ("shared", "own_k", "no_diag", "real_attn", "binary_map")
+# the variants defined for one precision only: variant -> binary
+ATTN_VARIANT_PRECISION = {"real_attn": True, "binary_map": False}
 
 
 @dataclass
@@ -343,12 +351,16 @@ class LocalOp(nn.Module):
 class SA(nn.Module):
     """Offset-attention block (PCT's SA_Layer names)."""
 
-    def __init__(self, c2, c_qk, variant="shared"):
+    def __init__(self, c2, c_qk, variant="shared", binary=None):
         super().__init__()
         self.q_conv = nn.Conv1d(c2, c_qk, 1, bias=False)
         self.k_conv = nn.Conv1d(c2, c_qk, 1, bias=False)
         if variant not in ATTN_VARIANTS:
             raise ValueError(f"attention variant {variant!r}: not one of {ATTN_VARIANTS}")
+        want = ATTN_VARIANT_PRECISION.get(variant)
+        if want is not None and binary is not None and want != binary:
+            raise ValueError(f"attention variant {variant!r} is for "
+                             f"{'binary' if want else 'FP'} models only")
         self.variant = variant
         if self.variant != "own_k":
             self.k_conv.weight = self.q_conv.weight
@@ -361,7 +373,10 @@ class SA(nn.Module):
         integer factors), the energy matrix, its row softmax S, S's column
         sums and the column-normalised map A."""
         own_k = self.variant == "own_k"
-        if binary:
+        if binary and self.variant == "real_attn":
+            q = binary_linear(x, self.q_conv, "h", thr, self.training)
+            e = torch.matmul(q, q.transpose(1, 2))
+        elif binary:
             q = binary_linear(x, self.q_conv, "h", thr, self.training)
             beta_q = mean_abs(q, (1, 2), not self.training)
             q = act_sign(q)
@@ -386,7 +401,11 @@ class SA(nn.Module):
     def forward(self, x, binary, thr, attn_thr):
         tr = self.training
         _, _, s, col, a = self.attention(x, binary, thr)
-        if binary:
+        if binary and self.variant == "real_attn":
+            v = binary_linear(x, self.v_conv, "h", thr, tr)
+            r = torch.matmul(a.transpose(1, 2), v)
+            t = binary_linear(x - r, self.trans_conv, "sign", thr, tr)
+        elif binary:
             v = binary_linear(x, self.v_conv, "h", thr, tr)
             beta_a = mean_abs(a, (1, 2), not tr)
             beta_v = mean_abs(v, (1, 2), not tr)
@@ -394,6 +413,11 @@ class SA(nn.Module):
             vs = act_sign(v)
             r = (beta_v * beta_a) * torch.matmul(ha.transpose(1, 2), vs)
             t = binary_linear(x - r, self.trans_conv, "sign", thr, tr)
+        elif self.variant == "binary_map":
+            v = _lin(x, self.v_conv)
+            ha = mean_abs(a, (1, 2), not tr) * attention_step(s, col, a, attn_thr)
+            r = torch.matmul(ha.transpose(1, 2), v)
+            t = _lin(x - r, self.trans_conv)
         else:
             v = _lin(x, self.v_conv)
             r = torch.matmul(fp_mixing(a).transpose(1, 2), v)
@@ -403,7 +427,7 @@ class SA(nn.Module):
 
 
 class PtLast(nn.Module):
-    def __init__(self, cfg, attn_variant="shared"):
+    def __init__(self, cfg, attn_variant="shared", binary=None):
         super().__init__()
         c2 = cfg.c2
         self.conv1 = nn.Conv1d(c2, c2, 1, bias=False)
@@ -411,7 +435,7 @@ class PtLast(nn.Module):
         self.bn1 = nn.BatchNorm1d(c2)
         self.bn2 = nn.BatchNorm1d(c2)
         for i in range(1, cfg.n_sa + 1):
-            self.add_module(f"sa{i}", SA(c2, cfg.c_qk, attn_variant))
+            self.add_module(f"sa{i}", SA(c2, cfg.c_qk, attn_variant, binary))
         self.n_sa = cfg.n_sa
 
     def forward(self, f1, binary, thr, attn_thr):
@@ -440,7 +464,7 @@ class BPT(nn.Module):
         self.bn2 = nn.BatchNorm1d(cfg.c_emb)
         self.gather_local_0 = LocalOp(2 * cfg.c_emb, cfg.c1)
         self.gather_local_1 = LocalOp(2 * cfg.c1, cfg.c2)
-        self.pt_last = PtLast(cfg, attn_variant)
+        self.pt_last = PtLast(cfg, attn_variant, binary)
         self.attn_variant = attn_variant
         self.conv_fuse = nn.Sequential(
             nn.Conv1d((cfg.n_sa + 1) * cfg.c2, cfg.c_fuse, 1, bias=False),

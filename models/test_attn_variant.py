@@ -18,6 +18,10 @@ flip-equivariant twin structure), on random clouds:
   with its diagonal left out (S[i][i] = 0, the rest renormalised);
 * attn_probe.probe reports only its column figures for a variant, and a
   ``no_diag`` block never admits the token itself;
+* ``real_attn`` (binary) and ``binary_map`` (FP): every SA block's output is
+  the one computed here from its layers (real attention with binary linears;
+  the FP block with ``A_b = beta_A H(A >= t)``), the descriptors differ from
+  the shared model's, and neither builds for the other precision;
 * ``bake`` of a flip-equivariant ``own_k`` model keeps k_conv's own weight;
 * ``export.export`` refuses a checkpoint of a variant (SystemExit), so an
   experiment cannot become a blob the runtime would compute differently.
@@ -135,6 +139,44 @@ def check(bt, tw, binary, flip):
     return own
 
 
+def check_hybrid(bt, tw, binary, flip):
+    """real_attn (binary) and binary_map (FP): each SA block's output, computed
+    here from the block's own layers, and the guard against the other precision."""
+    import torch
+
+    x = tw._clouds()
+    base = tw._calibrated(tw._model(bt, binary, flip, seed=5), x)
+    variant = "real_attn" if binary else "binary_map"
+    try:
+        bt.BPT(base.cfg, binary=not binary, attn_variant=variant)
+    except ValueError as e:
+        assert variant in str(e), e
+    else:
+        raise AssertionError(f"{variant} built for the other precision")
+    hy = _variant(bt, base, variant)
+    thr = base.cfg.act_threshold
+    with torch.no_grad():
+        for sa, xi in bt.sa_inputs(hy, x):
+            def lin(conv, inp, kind="h"):
+                if binary:
+                    return bt.binary_linear(inp, conv, kind, thr, False)
+                return bt._lin(inp, conv)
+            q = lin(sa.q_conv, xi)
+            _, e, s, col, a = sa.attention(xi, binary, thr)
+            assert tw._rel(torch.matmul(q, q.transpose(1, 2)), e) < 1e-6, "E = Q Q^T, Q real"
+            assert tw._rel(torch.softmax(e.double(), dim=-1).float(), s) < 1e-5
+            if not binary:  # beta_A H(A >= t), the tie-free rule on S (float64)
+                h = (s.double() >= thr * (bt.ATTN_EPS + col.double())).float()
+                assert 0 < float(h.sum()) < h.numel()
+                a = a.abs().mean(dim=(1, 2), keepdim=True) * h
+            r = torch.matmul(a.transpose(1, 2), lin(sa.v_conv, xi))
+            t = lin(sa.trans_conv, xi - r, "sign")
+            want = xi + torch.relu(bt._bn(t, sa.after_norm, False))
+            got = sa(xi, binary, thr, base.cfg.attention_threshold)
+            assert tw._rel(want, got) < 1e-4, (variant, tw._rel(want, got))
+    assert tw._rel(base(x).detach(), hy(x).detach()) > 1e-3, f"{variant} changes the descriptors"
+
+
 def check_export(bt, own):
     import torch
 
@@ -164,6 +206,7 @@ def run_all(report=None):
     for binary in (True, False):
         for flip in (False, True):
             m = check(bt, tw, binary, flip)
+            check_hybrid(bt, tw, binary, flip)
             own = own or m
             if report is not None:
                 report(f"binary={binary!s:5} flip={flip!s:5}: ok")
