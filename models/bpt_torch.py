@@ -407,6 +407,8 @@ class SA(nn.Module):
             t = binary_linear(x - r, self.trans_conv, "sign", thr, tr)
         elif binary:
             v = binary_linear(x, self.v_conv, "h", thr, tr)
+            if getattr(self, "v_log_scale", None) is not None:
+                v = v * torch.exp(self.v_log_scale)  # training only: see enable_v_scale
             beta_a = mean_abs(a, (1, 2), not tr)
             beta_v = mean_abs(v, (1, 2), not tr)
             ha = attention_step(s, col, a, attn_thr)
@@ -611,13 +613,34 @@ def sa_inputs(model, x):
     return inputs
 
 
+V_SCALE_KEY = "v_log_scale"
+
+
+def enable_v_scale(model):
+    """Give every SA block a trainable log-scale g on V (in place; g = 0, so
+    the model computes what it did). A training-only reparametrization, not
+    a change to MODEL.md: ``exp(g) V`` is ``V`` with ``v_conv``'s latent
+    weight and bias scaled by ``exp(g)`` (alpha = mean |W| scales with it,
+    ``sign(W - mean W)`` does not change), which is how ``bake`` exports it.
+    Why (models/train_logs/vscale.prereg.txt): ``R``'s size is ``beta_A
+    beta_V``, with ``beta_A`` about ``1 / n``, so Adam's small steps on
+    ``v_conv`` can grow ``R`` only slowly; g lets the optimiser set it."""
+    for i in range(1, model.cfg.n_sa + 1):
+        sa = getattr(model.pt_last, f"sa{i}")
+        if getattr(sa, V_SCALE_KEY, None) is None:
+            sa.register_parameter(V_SCALE_KEY, nn.Parameter(torch.zeros(())))
+    return model
+
+
+def has_v_scale(sd):
+    return any(k.endswith("." + V_SCALE_KEY) for k in sd)
+
+
 def bake(model):
-    """A plain BPT (no parametrizations) computing what ``model`` computes,
-    with symmetrized BN statistics; ``model`` itself is left untouched."""
+    """A plain BPT (no parametrizations, no V log-scale: folded into
+    ``v_conv``) computing what ``model`` computes, with symmetrized BN
+    statistics; ``model`` itself is left untouched."""
     plain = BPT(model.cfg, binary=model.binary, attn_variant=model.attn_variant)
-    if not is_flip_equivariant(model):
-        plain.load_state_dict(model.state_dict())
-        return plain.train(model.training)
     sd = {}
     with torch.no_grad():
         for name in plain.state_dict():
@@ -626,8 +649,14 @@ def bake(model):
                 mod_path = mod_path[:-len("k_conv")] + "q_conv"
             mod = model.get_submodule(mod_path)
             sd[name] = getattr(mod, leaf).detach().clone()
+        for i in range(1, model.cfg.n_sa + 1):
+            g = getattr(getattr(model.pt_last, f"sa{i}"), V_SCALE_KEY, None)
+            if g is not None:
+                for leaf in ("weight", "bias"):
+                    sd[f"pt_last.sa{i}.v_conv.{leaf}"] *= torch.exp(g.detach())
     plain.load_state_dict(sd)
-    symmetrize_bn_stats(plain)
+    if is_flip_equivariant(model):
+        symmetrize_bn_stats(plain)
     return plain.train(model.training)
 
 

@@ -36,8 +36,8 @@ from safetensors.torch import save_file
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from bpt_torch import (BPT, BPTConfig, _twin, bake, export_state_dict,  # noqa: E402
-                       make_flip_equivariant)
+from bpt_torch import (BPT, BPTConfig, _twin, bake, enable_v_scale,  # noqa: E402
+                       export_state_dict, has_v_scale, make_flip_equivariant)
 
 
 def load_trained(path):
@@ -46,9 +46,14 @@ def load_trained(path):
     # a checkpoint of an experiment outside MODEL.md (train.py --attn-variant)
     # is built as it was trained; export() refuses it
     m = BPT(cfg, binary=bool(ck["binary"]), attn_variant=ck.get("attn_variant", "shared"))
-    if any(".parametrizations." in k for k in ck["model"]):
-        # train.py's last.pt of a --flip-equivariant run: the free parameters
-        make_flip_equivariant(m)
+    flip = any(".parametrizations." in k for k in ck["model"])
+    if flip or has_v_scale(ck["model"]):
+        # train.py's last.pt of a --flip-equivariant run (the free parameters)
+        # and/or of a --v-scale-lr run (the log-scales, folded by bake)
+        if flip:
+            make_flip_equivariant(m)
+        if has_v_scale(ck["model"]):
+            enable_v_scale(m)
         m.load_state_dict(ck["model"])
         m = bake(m)
         if ck.get("hist"):

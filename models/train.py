@@ -46,8 +46,9 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 import bpt_torch  # noqa: E402
-from bpt_torch import (BPT, BPTConfig, bake, geometry, load_exported,  # noqa: E402
-                       is_flip_equivariant, make_flip_equivariant, symmetrize_bn_stats)
+from bpt_torch import (BPT, BPTConfig, V_SCALE_KEY, bake, enable_v_scale, geometry,  # noqa: E402
+                       has_v_scale, is_flip_equivariant, load_exported, make_flip_equivariant,
+                       symmetrize_bn_stats)
 from pnv_dataset import PNVDataset, evaluate_recall  # noqa: E402
 
 # the grouping sizes: they set the geometry (FPS/kNN), not the weights' shapes
@@ -276,6 +277,25 @@ def relational_distill(d, t):
     return torch.nn.functional.smooth_l1_loss(dist(d), dist(t.detach()))
 
 
+def token_gram(x):
+    """Cosine similarities between the tokens of each cloud: x (B, n, C) ->
+    (B, n, n). Width-agnostic, so a student and a teacher of different
+    widths compare token for token (they share the batch's geometry)."""
+    xn = torch.nn.functional.normalize(x, dim=-1, eps=1e-6)
+    return torch.matmul(xn, xn.transpose(1, 2))
+
+
+def feature_distill(s_outs, t_outs):
+    """Mean over the SA blocks of the squared difference of the student's and
+    the teacher's token Gram matrices (train.py --feat-distill-weight)."""
+    if len(s_outs) != len(t_outs):
+        raise ValueError(f"{len(s_outs)} student blocks, {len(t_outs)} teacher blocks")
+    loss = 0.0
+    for s_, t_ in zip(s_outs, t_outs):
+        loss = loss + ((token_gram(s_) - token_gram(t_.detach())) ** 2).mean()
+    return loss / len(s_outs)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", required=True)
@@ -337,6 +357,9 @@ def main(argv=None):
                     help="an exported FP model (safetensors) as a teacher: adds "
                          "--distill-weight x relational distillation of the batch's distances")
     ap.add_argument("--distill-weight", type=float, default=1.0)
+    ap.add_argument("--feat-distill-weight", type=float, default=0.0,
+                    help="> 0 (with --distill): also match the teacher's token similarities "
+                         "after every SA block (feature_distill), with this weight")
     ap.add_argument("--snapshots", action="store_true",
                     help="also keep every evaluation's last.pt as OUT/snap/step_N.pt (for choosing "
                          "a checkpoint on a validation set afterwards)")
@@ -349,6 +372,10 @@ def main(argv=None):
     ap.add_argument("--attn-variant", choices=bpt_torch.ATTN_VARIANTS, default="shared",
                     help="the energy of the attention: shared = MODEL.md (the only one the "
                     "runtime computes); own_k, no_diag: experiments outside the contract")
+    ap.add_argument("--v-scale-lr", type=float, default=0.0,
+                    help="> 0: a trainable log-scale on each SA block's V (bpt_torch.enable_v_scale; "
+                         "folded into v_conv on export, so still MODEL.md's network), at this lr "
+                         "(following the schedule's shape)")
     ap.add_argument("--resume", default=None, help="last.pt to continue from")
     ap.add_argument("--schedule-start", default=None,
                     help="UTC HH:MM the run first started (with --resume: the lr schedule continues)")
@@ -391,6 +418,8 @@ def main(argv=None):
             log(fh, "--init-from: configuration " + ", ".join(
                 f"{k} {ck0['cfg'].get(k)} -> {getattr(cfg, k)}" for k in regrouped))
         sd0 = ck0["model"]
+        if has_v_scale(sd0):
+            enable_v_scale(model)
         if any(".parametrizations." in k for k in sd0):
             # a flip-equivariant checkpoint (a warm restart with a new lr
             # schedule): the structure has to exist before its weights load
@@ -422,6 +451,9 @@ def main(argv=None):
     if a.flip_equivariant and not is_flip_equivariant(model):
         make_flip_equivariant(model)
         log(fh, "flip-equivariant twin-channel structure")
+    if a.v_scale_lr > 0:
+        enable_v_scale(model)
+        log(fh, f"V log-scale per SA block, lr {a.v_scale_lr} (x the schedule)")
     teacher = None
     if a.distill:
         teacher = load_exported(a.distill).eval()
@@ -432,9 +464,24 @@ def main(argv=None):
         if any(getattr(teacher.cfg, k) != getattr(cfg, k) for k in GEO_KEYS):
             raise SystemExit(f"--distill {a.distill}: grouping configuration differs")
         log(fh, f"teacher {a.distill} (binary={teacher.binary}), weight {a.distill_weight}")
+    taps = {}
+    if a.feat_distill_weight > 0:
+        if teacher is None:
+            raise SystemExit("--feat-distill-weight needs --distill")
+        if teacher.cfg.n_sa != cfg.n_sa:
+            raise SystemExit(f"--feat-distill-weight: teacher has {teacher.cfg.n_sa} SA blocks")
+        # the SA outputs of the last forward pass of each network
+        model.pt_last.register_forward_hook(lambda mod, inp, out: taps.__setitem__("s", out))
+        teacher.pt_last.register_forward_hook(lambda mod, inp, out: taps.__setitem__("t", out))
+        log(fh, f"feature distillation (token Gram after each SA block), weight {a.feat_distill_weight}")
     n_par = sum(p.numel() for p in model.parameters())
     log(fh, f"{n_par} parameters")
-    opt = torch.optim.Adam(model.parameters(), lr=a.lr)
+    vs_par = [p_ for n_, p_ in model.named_parameters() if n_.endswith("." + V_SCALE_KEY)]
+    vs_ids = {id(p_) for p_ in vs_par}
+    groups = [{"params": [p_ for p_ in model.parameters() if id(p_) not in vs_ids], "lr_mult": 1.0}]
+    if vs_par:
+        groups.append({"params": vs_par, "lr_mult": (a.v_scale_lr / a.lr) if a.v_scale_lr > 0 else 1.0})
+    opt = torch.optim.Adam(groups, lr=a.lr)
     # an epoch: every usable training submap in a batch once on average
     per_step = 3 * a.groups if a.batch_mode == "groups" else 1
     spe = a.steps_per_epoch or int(math.ceil(len(data.usable) / per_step))
@@ -442,6 +489,8 @@ def main(argv=None):
     step0, best, hist = 0, None, []
     if a.resume:
         ck = torch.load(a.resume)
+        if has_v_scale(ck["model"]) != bool(vs_par):
+            raise SystemExit(f"--resume {a.resume}: --v-scale-lr must match the run it continues")
         if ck.get("attn_variant", "shared") != a.attn_variant:
             raise SystemExit(f"--resume {a.resume}: attention variant "
                              f"{ck.get('attn_variant', 'shared')}, not {a.attn_variant}")
@@ -506,7 +555,7 @@ def main(argv=None):
     cache = None
     t_start = time.time()
     run_loss, run_n, run_active, t_win = 0.0, 0, 0, time.time()
-    run_kd = 0.0
+    run_kd = run_fkd = 0.0
     step = step0
     order = []
     while step < total:
@@ -523,7 +572,7 @@ def main(argv=None):
         else:
             idx = sample_tuple(data, q, rng, cache, hard_frac=a.hard_frac)
         for gph in opt.param_groups:
-            gph["lr"] = lr_at(step)
+            gph["lr"] = lr_at(step) * gph.get("lr_mult", 1.0)
         x, geo = data.batch(idx)
         x = yaw_augment(x, rng, a.rot_aug, a.rot_jitter_deg)
         d = model(x, geo)
@@ -537,6 +586,10 @@ def main(argv=None):
             kd = relational_distill(d, dt_)
             run_kd += kd.item()
             loss = loss + a.distill_weight * kd
+            if a.feat_distill_weight > 0:
+                fkd = feature_distill(taps["s"], taps["t"])
+                run_fkd += fkd.item()
+                loss = loss + a.feat_distill_weight * fkd
         opt.zero_grad(set_to_none=True)
         if loss.item() > 0:
             loss.backward()
@@ -550,9 +603,12 @@ def main(argv=None):
             log(fh, f"step {step}/{total} ep {step / spe:.2f} loss {run_loss / run_n:.4f} "
                     f"active {run_active}/{run_n} lr {lr_at(step):.2e} "
                     f"{el / run_n:.3f} s/step |d| {d.norm(dim=1).mean().item():.2f}"
-                    + (f" distill {run_kd / run_n:.4f}" if teacher is not None else ""))
+                    + (f" distill {run_kd / run_n:.4f}" if teacher is not None else "")
+                    + (f" feat {run_fkd / run_n:.4f}" if a.feat_distill_weight > 0 else "")
+                    + (" v-scale " + " ".join(f"{math.exp(float(p_)):.3f}" for p_ in vs_par)
+                       if vs_par else ""))
             run_loss, run_n, run_active, t_win = 0.0, 0, 0, time.time()
-            run_kd = 0.0
+            run_kd = run_fkd = 0.0
         if step % a.eval_every == 0:
             cache = do_eval(step, a.hard_frac > 0)
     if not hist or hist[-1]["step"] != step:
