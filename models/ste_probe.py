@@ -12,6 +12,14 @@ range, where training passes a gradient (models/bpt_torch.py):
   (train.py's option of the same name);
 * ``H(x >= t)``: ``0 <= x <= 1``; for ``H`` also the share of ones.
 
+It also prints the share of *constant channels*: channels (the last axis) whose
+binarized value is the same in more than 99 % of their entries over the
+submaps and tokens, so a binary layer reading them gets no information from
+them (not for the attention map, whose last axis is tokens). In v8 the
+``trans_conv`` input ``sign(x - R)`` has 15-52 % constant channels in
+sa1-sa4: ``x >= 0`` and ``R`` is small, so the sign is a presence bit
+(models/train_logs/lever.prereg.txt).
+
 Why (models/train_logs/aclip.prereg.txt): ``sign(x)`` does not depend on x's
 scale, the plain clip of 1 does, so a layer whose output grows (v8's later
 ``v_conv``) passes its gradient to fewer and fewer of its outputs.
@@ -42,6 +50,13 @@ def labels(n_sa):
     return out + ["conv_fuse in Z (H)"]
 
 
+def constant_channels(bits, share=0.99):
+    """Share of the channels (last axis) of a boolean tensor that take one
+    value in more than ``share`` of their entries."""
+    p = bits.reshape(-1, bits.shape[-1]).float().mean(0)
+    return float(((p > share) | (p < 1 - share)).float().mean())
+
+
 @torch.no_grad()
 def clip_shares(model, x, k=0.0):
     """One dict per binarized activation: kind, mean |x|, share in the clip
@@ -53,14 +68,16 @@ def clip_shares(model, x, k=0.0):
         a = v.detach().abs()
         m = float(a.mean())
         c = bpt_torch.act_clip(m, k)
-        rec.append({"kind": "sign", "mean_abs": m, "in_clip": float((a <= c).float().mean())})
+        rec.append({"kind": "sign", "mean_abs": m, "in_clip": float((a <= c).float().mean()),
+                    "const": constant_channels(v.detach() >= 0)})
         return sign0(v, clip)
 
     def step(v, t, lo=0.0, hi=1.0):
         d = v.detach()
         rec.append({"kind": "H", "mean_abs": float(d.abs().mean()),
                     "in_clip": float(((d >= lo) & (d <= hi)).float().mean()),
-                    "ones": float((d >= t).float().mean())})
+                    "ones": float((d >= t).float().mean()),
+                    "const": constant_channels(d >= t)})
         return step0(v, t, lo, hi)
 
     bpt_torch.bin_sign, bpt_torch.bin_step = sign, step
@@ -91,8 +108,9 @@ def main():
               f"{'max(1, %g mean|x|)' % a.act_clip_beta if a.act_clip_beta > 0 else '1'}):")
         for name, r in zip(labels(m.cfg.n_sa), rec):
             ones = f", ones {100 * r['ones']:.1f} %" if "ones" in r else ""
+            const = "" if " A (H)" in name else f", constant channels {100 * r['const']:.1f} %"
             print(f"  {name:32s} mean|x| {r['mean_abs']:.3f}, gradient reaches "
-                  f"{100 * r['in_clip']:.1f} %{ones}")
+                  f"{100 * r['in_clip']:.1f} %{ones}{const}")
     return 0
 
 

@@ -17,6 +17,8 @@ Checks the gradients the binarizers pass in training:
 * ``act_sign``: an activation's sign STE clip is 1 with ``ACT_CLIP_BETA = 0``
   and ``max(1, K mean |x|)`` with ``K > 0``; the forward value does not depend
   on ``K``;
+* ``ste_probe.constant_channels`` on a hand-made tensor (a channel at 99.5 %
+  one value is constant, at 98.5 % it is not);
 * ``ste_probe.clip_shares``: one record per binarized activation, in the order
   of ``ste_probe.labels``.
 
@@ -180,6 +182,18 @@ def check_probe(bt):
             assert r0 == r1, (name, r0, r1)
     assert wide >= 4, wide
     assert bt.bin_sign.__name__ == "bin_sign" and bt.bin_step.__name__ == "bin_step"
+    # constant channels: of 4 channels over 200 entries, one always true, one
+    # true in 199 (99.5 %: constant), one in 197 (98.5 %: not), one in half
+    b = torch.zeros(2, 100, 4, dtype=torch.bool)
+    b[..., 0] = True
+    b[..., 1] = True
+    b[0, 0, 1] = False
+    b[..., 2] = True
+    b[0, :3, 2] = False
+    b[0, :, 3] = True
+    assert ste_probe.constant_channels(b) == 0.5, ste_probe.constant_channels(b)
+    assert ste_probe.constant_channels(~b) == 0.5
+    assert all(0.0 <= r["const"] <= 1.0 for r in rec0)
 
 
 def main():

@@ -12,7 +12,8 @@ second one evaluated exactly the second town's test submaps (its log's test
 count equals ``PNVDataset(town2).entries('test')``), so a validation town,
 not the training data's test split, decides ``best.pt``. Then a run with
 ``--init-from models/default.safetensors`` and no step must write the shipped
-model's tensors unchanged into ``best.pt``.
+model's tensors unchanged into ``best.pt``. Also ``train.feature_distill``
+(``--feat-distill-weight``) on hand-made tokens.
 
 Without torch the test is skipped (exit 0 with a message), like test_parity.py.
 """
@@ -74,6 +75,38 @@ def run_smoke():
         return n_test
 
 
+def check_feature_distill():
+    """train.feature_distill: 0 for equal token similarities (also at another
+    width or scale), the mean over blocks of the squared Gram difference, and
+    a gradient for the student only."""
+    import torch
+    sys.path.insert(0, HERE)
+    import train
+
+    torch.manual_seed(0)
+    s = [torch.rand(2, 5, 8, requires_grad=True) for _ in range(2)]
+    t = [x.detach().repeat(1, 1, 2) * 3.0 for x in s]  # same cosines, twice the width
+    assert train.feature_distill(s, t).item() < 1e-10
+    t2 = [torch.rand(2, 5, 4, requires_grad=True) for _ in range(2)]
+    got = train.feature_distill(s, t2)
+    want = sum(((train.token_gram(a) - train.token_gram(b)) ** 2).mean() for a, b in zip(s, t2)) / 2
+    assert torch.allclose(got, want), (got, want)
+    g = train.token_gram(s[0])
+    assert torch.allclose(g.diagonal(dim1=1, dim2=2), torch.ones(2, 5), atol=1e-6)
+    got.backward()
+    assert s[0].grad is not None and float(s[0].grad.abs().sum()) > 0
+    assert t2[0].grad is None, "the teacher must get no gradient"
+
+
+def test_feature_distill():
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        import pytest
+        pytest.skip("torch is not installed")
+    check_feature_distill()
+
+
 def test_train_smoke():
     try:
         import torch  # noqa: F401
@@ -89,6 +122,7 @@ def main():
     except ImportError:
         print("test_train: torch is not installed; skipped")
         return 0
+    check_feature_distill()
     n = run_smoke()
     print(f"test_train: ok (2 steps each; test clouds {n[0]} own, {n[1]} with --eval-data)")
     return 0

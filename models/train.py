@@ -605,7 +605,7 @@ def main(argv=None):
                     f"{el / run_n:.3f} s/step |d| {d.norm(dim=1).mean().item():.2f}"
                     + (f" distill {run_kd / run_n:.4f}" if teacher is not None else "")
                     + (f" feat {run_fkd / run_n:.4f}" if a.feat_distill_weight > 0 else "")
-                    + (" v-scale " + " ".join(f"{math.exp(float(p_)):.3f}" for p_ in vs_par)
+                    + (" v-scale " + " ".join(f"{math.exp(p_.item()):.3f}" for p_ in vs_par)
                        if vs_par else ""))
             run_loss, run_n, run_active, t_win = 0.0, 0, 0, time.time()
             run_kd = run_fkd = 0.0
