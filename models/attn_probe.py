@@ -53,6 +53,16 @@ def load(path):
     return load_trained(path)[0]
 
 
+def as_variant(m, variant):
+    """The same tensors in a BPT computing attention variant ``variant``
+    (bpt_torch.ATTN_VARIANTS; ValueError where the variant is not for this
+    precision): the "start" of a run with train.py --attn-variant, before any
+    training step (MODEL_CARD, "After v8: where the gap lives")."""
+    out = bpt_torch.BPT(m.cfg, binary=m.binary, attn_variant=variant)
+    out.load_state_dict(m.state_dict())
+    return out.eval()
+
+
 def test_submaps(ds, n):
     """n submaps of ds's test split, evenly spaced, as one (n, N, 3) tensor."""
     ents = ds.entries("test")
@@ -154,6 +164,9 @@ def main():
                     help="also recall@1 on the test split: as trained, self-only, off")
     ap.add_argument("--modes", default="trained,self,off",
                     help="with --recall: which of trained, self, off (comma-separated)")
+    ap.add_argument("--as-variant", choices=bpt_torch.ATTN_VARIANTS, default=None,
+                    help="probe each model's tensors computed as this attention variant, "
+                         "untrained (the zero-shot start of a train.py --attn-variant run)")
     a = ap.parse_args()
     modes = [x.strip() for x in a.modes.split(",") if x.strip()]
     if not set(modes) <= {"trained", "self", "off"}:
@@ -163,6 +176,11 @@ def main():
     x = test_submaps(ds, a.n)
     for path in a.models:
         m = load(path)
+        if a.as_variant is not None:
+            try:
+                m = as_variant(m, a.as_variant)
+            except ValueError as e:
+                ap.error(f"{path}: {e}")
         if a.attn_threshold is not None:
             m.cfg.attn_threshold = a.attn_threshold
         kind = "binary" if m.binary else "FP"

@@ -19,7 +19,9 @@ that the attention is not degenerate), binary and FP:
   binary model, ``fp_mixing`` for an FP one) gives exactly the diagonal of
   the original's result on a random map, inside ``Ablate("off")`` zeros;
   on the FP model "self" changes the descriptors;
-* leaving a context restores the model's computation.
+* leaving a context restores the model's computation;
+* ``as_variant`` ("shared" unchanged, "real_attn" changes a binary model's
+  descriptors, "binary_map" refused for a binary model).
 
 Without torch the test is skipped (exit 0 with a message), like test_parity.py.
 """
@@ -109,6 +111,29 @@ def check(ap, tw, binary):
     return rows
 
 
+def check_as_variant(ap, tw):
+    """``as_variant``: "shared" computes what the model computes; a binary
+    model as "real_attn" computes something else (so the check can fail); a
+    variant of the other precision is refused with ValueError."""
+    import torch
+
+    bt = ap.bpt_torch
+    x = tw._clouds()
+    m = tw._calibrated(tw._model(bt, True, False, seed=32), x).eval()
+    with torch.no_grad():
+        d = m(x)
+        same = ap.as_variant(m, "shared")
+        assert same.attn_variant == "shared" and torch.equal(same(x), d)
+        real = ap.as_variant(m, "real_attn")
+        assert real.attn_variant == "real_attn" and _rel(d, real(x)) > 1e-3
+    try:
+        ap.as_variant(m, "binary_map")
+    except ValueError:
+        pass
+    else:
+        raise AssertionError("binary_map is for FP models only")
+
+
 def run_all(report=None):
     """Every check; False without torch. ``report`` gets a line per model."""
     mods = _modules()
@@ -119,6 +144,7 @@ def run_all(report=None):
         rows = check(ap, tw, binary)
         if report is not None:
             report(f"binary={binary!s:5}: sa1 {rows[0]}")
+    check_as_variant(ap, tw)
     return True
 
 
