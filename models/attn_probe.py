@@ -63,6 +63,18 @@ def as_variant(m, variant):
     return out.eval()
 
 
+@torch.no_grad()
+def scale_v(m, factor):
+    """m with every SA block's v_conv weight and bias multiplied by factor (in
+    place): V scaled, the signs of its latent weight unchanged, which is what
+    train.py --v-scale-lr's log-scale exports as (bpt_torch.enable_v_scale)."""
+    for i in range(1, m.cfg.n_sa + 1):
+        v = getattr(m.pt_last, f"sa{i}").v_conv
+        v.weight.mul_(factor)
+        v.bias.mul_(factor)
+    return m
+
+
 def test_submaps(ds, n):
     """n submaps of ds's test split, evenly spaced, as one (n, N, 3) tensor."""
     ents = ds.entries("test")
@@ -167,6 +179,9 @@ def main():
     ap.add_argument("--as-variant", choices=bpt_torch.ATTN_VARIANTS, default=None,
                     help="probe each model's tensors computed as this attention variant, "
                          "untrained (the zero-shot start of a train.py --attn-variant run)")
+    ap.add_argument("--scale-v", type=float, default=None,
+                    help="probe each model with every v_conv's weight and bias times this "
+                         "factor, untrained (models/train_logs/lever.prereg.txt)")
     a = ap.parse_args()
     modes = [x.strip() for x in a.modes.split(",") if x.strip()]
     if not set(modes) <= {"trained", "self", "off"}:
@@ -181,6 +196,8 @@ def main():
                 m = as_variant(m, a.as_variant)
             except ValueError as e:
                 ap.error(f"{path}: {e}")
+        if a.scale_v is not None:
+            scale_v(m, a.scale_v)
         if a.attn_threshold is not None:
             m.cfg.attn_threshold = a.attn_threshold
         kind = "binary" if m.binary else "FP"

@@ -622,7 +622,7 @@ def enable_v_scale(model):
     a change to MODEL.md: ``exp(g) V`` is ``V`` with ``v_conv``'s latent
     weight and bias scaled by ``exp(g)`` (alpha = mean |W| scales with it,
     ``sign(W - mean W)`` does not change), which is how ``bake`` exports it.
-    Why (models/train_logs/vscale.prereg.txt): ``R``'s size is ``beta_A
+    Why (models/train_logs/lever.prereg.txt): ``R``'s size is ``beta_A
     beta_V``, with ``beta_A`` about ``1 / n``, so Adam's small steps on
     ``v_conv`` can grow ``R`` only slowly; g lets the optimiser set it."""
     for i in range(1, model.cfg.n_sa + 1):

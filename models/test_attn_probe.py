@@ -21,7 +21,8 @@ that the attention is not degenerate), binary and FP:
   on the FP model "self" changes the descriptors;
 * leaving a context restores the model's computation;
 * ``as_variant`` ("shared" unchanged, "real_attn" changes a binary model's
-  descriptors, "binary_map" refused for a binary model).
+  descriptors, "binary_map" refused for a binary model) and ``scale_v``
+  (weights and biases scaled, descriptors changed).
 
 Without torch the test is skipped (exit 0 with a message), like test_parity.py.
 """
@@ -126,6 +127,14 @@ def check_as_variant(ap, tw):
         assert same.attn_variant == "shared" and torch.equal(same(x), d)
         real = ap.as_variant(m, "real_attn")
         assert real.attn_variant == "real_attn" and _rel(d, real(x)) > 1e-3
+        # scale_v: weight and bias times the factor, and a changed descriptor
+        v1 = m.pt_last.sa1.v_conv
+        w, b = v1.weight.clone(), v1.bias.clone()
+        scaled = ap.scale_v(ap.as_variant(m, "shared"), 4.0)
+        assert torch.equal(scaled.pt_last.sa1.v_conv.weight, 4.0 * w)
+        assert torch.equal(scaled.pt_last.sa1.v_conv.bias, 4.0 * b)
+        assert torch.equal(v1.weight, w), "as_variant must not share tensors with m"
+        assert _rel(d, scaled(x)) > 1e-6
     try:
         ap.as_variant(m, "binary_map")
     except ValueError:
