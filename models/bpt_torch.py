@@ -315,7 +315,9 @@ def binary_linear(x, conv, binarizer, thr, training):
     exact = not training
     alpha, wb = binary_weight(conv.weight[:, :, 0], exact)
     beta = mean_abs(x, (1, 2), exact)  # per cloud, (B, 1, 1)
-    xb = act_sign(x) if binarizer == "sign" else bin_step(x, thr)
+    m = getattr(conv, ACT_SHIFT_KEY, None)  # outside MODEL.md: see enable_act_shift
+    xs = x if m is None else x - m
+    xb = act_sign(xs) if binarizer == "sign" else bin_step(xs, thr)
     acc = torch.matmul(xb, wb.t())
     y = (alpha * beta) * acc
     if conv.bias is not None:
@@ -636,11 +638,63 @@ def has_v_scale(sd):
     return any(k.endswith("." + V_SCALE_KEY) for k in sd)
 
 
+ACT_SHIFT_KEY = "act_shift"
+ACT_SHIFT_WHERE = ("trans", "h", "all")
+
+
+def act_shift_layers(model, where):
+    """The binary linears whose input binarizer gets a per-channel shift:
+    "trans": every SA block's ``trans_conv`` (input ``x - R``, sign); "h":
+    the layers with an H input, ``pt_last.conv1``, ``pt_last.conv2``, every
+    ``q_conv`` and ``v_conv`` and ``conv_fuse.0``; "all": both (every
+    binarized activation but the energy's and ``V``'s signs and the map's H)."""
+    if where not in ACT_SHIFT_WHERE:
+        raise ValueError(f"act shift {where!r}: not one of {ACT_SHIFT_WHERE}")
+    pl = model.pt_last
+    sas = [getattr(pl, f"sa{i}") for i in range(1, model.cfg.n_sa + 1)]
+    trans = [sa.trans_conv for sa in sas]
+    h = [pl.conv1, pl.conv2] + [c for sa in sas for c in (sa.q_conv, sa.v_conv)] + [model.conv_fuse[0]]
+    return {"trans": trans, "h": h, "all": h + trans}[where]
+
+
+def enable_act_shift(model, where):
+    """OUTSIDE MODEL.md (an experiment; export.py refuses it): a trainable
+    per-channel shift m on the input binarizer of the layers of
+    ``act_shift_layers(model, where)``, ``sign(X - m)`` or ``H(X - m >=
+    act_threshold)`` instead of ``sign(X)`` / ``H(X >= act_threshold)``
+    (``beta = mean |X|`` unchanged), m = 0 at the start, so the model
+    computes what it did. A learnable threshold per channel, like ReActNet's
+    RSign. Why (models/train_logs/shift.prereg.txt): ``trans_conv``'s input
+    ``sign(x - R)`` is a presence bit, constant in 15-52 % of v8's channels
+    (docs/MODEL-READING.md). In a flip-equivariant model m is tied across
+    twin channels like a bias. In place; returns model."""
+    from torch.nn.utils import parametrize
+    for conv in act_shift_layers(model, where):
+        if getattr(conv, ACT_SHIFT_KEY, None) is None:
+            conv.register_parameter(ACT_SHIFT_KEY, nn.Parameter(torch.zeros(conv.weight.shape[1])))
+            if is_flip_equivariant(model):
+                parametrize.register_parametrization(conv, ACT_SHIFT_KEY, _SymHidden())
+    return model
+
+
+def act_shift_of(sd):
+    """The enable_act_shift ``where`` of a state dict's model, or None."""
+    keys = [k for k in sd if k.endswith("." + ACT_SHIFT_KEY) or
+            k.endswith(f".parametrizations.{ACT_SHIFT_KEY}.original")]
+    if not keys:
+        return None
+    trans, h = any("trans_conv" in k for k in keys), any("conv_fuse" in k for k in keys)
+    return "all" if trans and h else ("h" if h else "trans")
+
+
 def bake(model):
     """A plain BPT (no parametrizations, no V log-scale: folded into
     ``v_conv``) computing what ``model`` computes, with symmetrized BN
     statistics; ``model`` itself is left untouched."""
     plain = BPT(model.cfg, binary=model.binary, attn_variant=model.attn_variant)
+    where = act_shift_of(model.state_dict())
+    if where is not None:
+        enable_act_shift(plain, where)
     sd = {}
     with torch.no_grad():
         for name in plain.state_dict():

@@ -36,7 +36,8 @@ from safetensors.torch import save_file
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from bpt_torch import (BPT, BPTConfig, _twin, bake, enable_v_scale,  # noqa: E402
+from bpt_torch import (BPT, BPTConfig, _twin, act_shift_of, bake, enable_act_shift,  # noqa: E402
+                       enable_v_scale,
                        export_state_dict, has_v_scale, make_flip_equivariant)
 
 
@@ -47,13 +48,17 @@ def load_trained(path):
     # is built as it was trained; export() refuses it
     m = BPT(cfg, binary=bool(ck["binary"]), attn_variant=ck.get("attn_variant", "shared"))
     flip = any(".parametrizations." in k for k in ck["model"])
-    if flip or has_v_scale(ck["model"]):
+    shift = act_shift_of(ck["model"])
+    if flip or has_v_scale(ck["model"]) or shift:
         # train.py's last.pt of a --flip-equivariant run (the free parameters)
         # and/or of a --v-scale-lr run (the log-scales, folded by bake)
+        # and/or of an --act-shift run (outside MODEL.md: kept, export refuses it)
         if flip:
             make_flip_equivariant(m)
         if has_v_scale(ck["model"]):
             enable_v_scale(m)
+        if shift:
+            enable_act_shift(m, shift)
         m.load_state_dict(ck["model"])
         m = bake(m)
         if ck.get("hist"):
@@ -79,6 +84,9 @@ def export(ckpt, out, bpt=None, precision=None, convert="target/release/bpt-conv
     if ck.get("attn_variant", "shared") != "shared":
         raise SystemExit(f"{ckpt}: attention variant {ck['attn_variant']!r} is outside MODEL.md; "
                          "the runtime does not compute it, so it is not exported")
+    if act_shift_of(model.state_dict()) is not None:
+        raise SystemExit(f"{ckpt}: act shifts (train.py --act-shift) are outside MODEL.md; "
+                         "the runtime does not compute them, so they are not exported")
     if s2_points:
         # the weights do not depend on the grouping sizes (1x1 convs, attention
         # and max-pool over any number of centroids): the same network, run

@@ -46,7 +46,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 import bpt_torch  # noqa: E402
-from bpt_torch import (BPT, BPTConfig, V_SCALE_KEY, bake, enable_v_scale, geometry,  # noqa: E402
+from bpt_torch import (ACT_SHIFT_KEY, BPT, BPTConfig, V_SCALE_KEY, act_shift_of,  # noqa: E402
+                       bake, enable_act_shift, enable_v_scale, geometry,
                        has_v_scale, is_flip_equivariant, load_exported, make_flip_equivariant,
                        symmetrize_bn_stats)
 from pnv_dataset import PNVDataset, evaluate_recall  # noqa: E402
@@ -376,6 +377,12 @@ def main(argv=None):
                     help="> 0: a trainable log-scale on each SA block's V (bpt_torch.enable_v_scale; "
                          "folded into v_conv on export, so still MODEL.md's network), at this lr "
                          "(following the schedule's shape)")
+    ap.add_argument("--act-shift", choices=bpt_torch.ACT_SHIFT_WHERE, default=None,
+                    help="OUTSIDE MODEL.md (not exported): a trainable per-channel shift on the "
+                         "input binarizer of trans_conv, or of every binary linear "
+                         "(bpt_torch.enable_act_shift)")
+    ap.add_argument("--act-shift-lr", type=float, default=0.0,
+                    help="the shifts' lr (following the schedule's shape; 0 = --lr)")
     ap.add_argument("--resume", default=None, help="last.pt to continue from")
     ap.add_argument("--schedule-start", default=None,
                     help="UTC HH:MM the run first started (with --resume: the lr schedule continues)")
@@ -420,6 +427,9 @@ def main(argv=None):
         sd0 = ck0["model"]
         if has_v_scale(sd0):
             enable_v_scale(model)
+        if act_shift_of(sd0) is not None:
+            raise SystemExit(f"--init-from {a.init_from}: has act shifts (outside MODEL.md); "
+                             "use --resume to continue such a run")
         if any(".parametrizations." in k for k in sd0):
             # a flip-equivariant checkpoint (a warm restart with a new lr
             # schedule): the structure has to exist before its weights load
@@ -454,6 +464,9 @@ def main(argv=None):
     if a.v_scale_lr > 0:
         enable_v_scale(model)
         log(fh, f"V log-scale per SA block, lr {a.v_scale_lr} (x the schedule)")
+    if a.act_shift:
+        enable_act_shift(model, a.act_shift)  # after the flip structure: the shifts are tied too
+        log(fh, f"act shift ({a.act_shift}; outside MODEL.md), lr {a.act_shift_lr or a.lr} (x the schedule)")
     teacher = None
     if a.distill:
         teacher = load_exported(a.distill).eval()
@@ -477,10 +490,14 @@ def main(argv=None):
     n_par = sum(p.numel() for p in model.parameters())
     log(fh, f"{n_par} parameters")
     vs_par = [p_ for n_, p_ in model.named_parameters() if n_.endswith("." + V_SCALE_KEY)]
-    vs_ids = {id(p_) for p_ in vs_par}
-    groups = [{"params": [p_ for p_ in model.parameters() if id(p_) not in vs_ids], "lr_mult": 1.0}]
+    sh_par = [p_ for n_, p_ in model.named_parameters()
+              if n_.endswith("." + ACT_SHIFT_KEY) or n_.endswith(f".{ACT_SHIFT_KEY}.original")]
+    own_ids = {id(p_) for p_ in vs_par + sh_par}
+    groups = [{"params": [p_ for p_ in model.parameters() if id(p_) not in own_ids], "lr_mult": 1.0}]
     if vs_par:
         groups.append({"params": vs_par, "lr_mult": (a.v_scale_lr / a.lr) if a.v_scale_lr > 0 else 1.0})
+    if sh_par:
+        groups.append({"params": sh_par, "lr_mult": (a.act_shift_lr / a.lr) if a.act_shift_lr > 0 else 1.0})
     opt = torch.optim.Adam(groups, lr=a.lr)
     # an epoch: every usable training submap in a batch once on average
     per_step = 3 * a.groups if a.batch_mode == "groups" else 1
@@ -491,6 +508,8 @@ def main(argv=None):
         ck = torch.load(a.resume)
         if has_v_scale(ck["model"]) != bool(vs_par):
             raise SystemExit(f"--resume {a.resume}: --v-scale-lr must match the run it continues")
+        if act_shift_of(ck["model"]) != a.act_shift:
+            raise SystemExit(f"--resume {a.resume}: --act-shift must match the run it continues")
         if ck.get("attn_variant", "shared") != a.attn_variant:
             raise SystemExit(f"--resume {a.resume}: attention variant "
                              f"{ck.get('attn_variant', 'shared')}, not {a.attn_variant}")
