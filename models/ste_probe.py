@@ -20,6 +20,14 @@ them (not for the attention map, whose last axis is tokens). In v8 the
 sa1-sa4: ``x >= 0`` and ``R`` is small, so the sign is a presence bit
 (models/train_logs/lever.prereg.txt).
 
+For every sign input it prints the *knife-edge* shares too: entries with
+``|x| < 1e-3`` and entries exactly 0, whose bit (``sign(0) = +1``) the
+smallest change flips. In v8's ``trans_conv`` inputs ``x - R`` 4.3 / 10.0 /
+6.6 / 12.6 % of the entries are exactly 0 in sa1-sa4 (``x = 0`` and ``R =
+0``), so any positive shift of the threshold turns them to -1
+(models/train_logs/shift.prereg.txt); where ``x = 0`` and ``R != 0`` the bit
+is ``-sign(R)``, with ``|R| = beta_A beta_V`` about 1e-3 in sa1.
+
 Why (models/train_logs/aclip.prereg.txt): ``sign(x)`` does not depend on x's
 scale, the plain clip of 1 does, so a layer whose output grows (v8's later
 ``v_conv``) passes its gradient to fewer and fewer of its outputs.
@@ -50,6 +58,14 @@ def labels(n_sa):
     return out + ["conv_fuse in Z (H)"]
 
 
+KNIFE_EDGE = 1e-3
+
+
+def knife_edge(v, eps=KNIFE_EDGE):
+    """Share of the entries of v with |v| < eps."""
+    return float((v.abs() < eps).float().mean())
+
+
 def constant_channels(bits, share=0.99):
     """Share of the channels (last axis) of a boolean tensor that take one
     value in more than ``share`` of their entries."""
@@ -69,7 +85,8 @@ def clip_shares(model, x, k=0.0):
         m = float(a.mean())
         c = bpt_torch.act_clip(m, k)
         rec.append({"kind": "sign", "mean_abs": m, "in_clip": float((a <= c).float().mean()),
-                    "const": constant_channels(v.detach() >= 0)})
+                    "const": constant_channels(v.detach() >= 0), "edge": knife_edge(a),
+                    "zero": float((a == 0).float().mean())})
         return sign0(v, clip)
 
     def step(v, t, lo=0.0, hi=1.0):
@@ -109,8 +126,10 @@ def main():
         for name, r in zip(labels(m.cfg.n_sa), rec):
             ones = f", ones {100 * r['ones']:.1f} %" if "ones" in r else ""
             const = "" if " A (H)" in name else f", constant channels {100 * r['const']:.1f} %"
+            edge = (f", |x| < {KNIFE_EDGE:g} in {100 * r['edge']:.1f} %, x = 0 in {100 * r['zero']:.1f} %"
+                    if "edge" in r else "")
             print(f"  {name:32s} mean|x| {r['mean_abs']:.3f}, gradient reaches "
-                  f"{100 * r['in_clip']:.1f} %{ones}{const}")
+                  f"{100 * r['in_clip']:.1f} %{ones}{const}{edge}")
     return 0
 
 

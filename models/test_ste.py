@@ -18,7 +18,8 @@ Checks the gradients the binarizers pass in training:
   and ``max(1, K mean |x|)`` with ``K > 0``; the forward value does not depend
   on ``K``;
 * ``ste_probe.constant_channels`` on a hand-made tensor (a channel at 99.5 %
-  one value is constant, at 98.5 % it is not);
+  one value is constant, at 98.5 % it is not) and ``knife_edge`` (the share
+  with ``|x| < 1e-3``), recorded for every sign input and no H input;
 * ``ste_probe.clip_shares``: one record per binarized activation, in the order
   of ``ste_probe.labels``.
 
@@ -194,6 +195,11 @@ def check_probe(bt):
     assert ste_probe.constant_channels(b) == 0.5, ste_probe.constant_channels(b)
     assert ste_probe.constant_channels(~b) == 0.5
     assert all(0.0 <= r["const"] <= 1.0 for r in rec0)
+    # the knife-edge share: |x| < 1e-3 (both signs, the edge itself excluded)
+    v = torch.tensor([0.0, 5e-4, -5e-4, 1e-3, -2e-3, 0.5, -1.0, 3.0])
+    assert ste_probe.knife_edge(v) == 3 / 8, ste_probe.knife_edge(v)
+    assert all(("edge" in r) == (r["kind"] == "sign") for r in rec0)
+    assert all(r["zero"] <= r["edge"] for r in rec0 if "edge" in r)
 
 
 def main():
