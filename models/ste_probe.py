@@ -3,6 +3,8 @@
 
     python3 models/ste_probe.py MODEL.safetensors|RUN/last.pt [...] --data /tmp/bench_seed7 [--n 8] [--act-clip-beta K]
 
+(For a train.py --act-shift run it prints the shifts' size first.)
+
 In eval mode on ``--n`` submaps of the benchmark's test split, for every
 binarized activation of the transformer (in the order the network computes
 them), prints ``mean |x|`` and the share of the input inside the STE's clip
@@ -123,6 +125,13 @@ def main():
         rec = clip_shares(m, x, a.act_clip_beta)
         print(f"{path} ({a.n} submaps of {a.data}, activation clip "
               f"{'max(1, %g mean|x|)' % a.act_clip_beta if a.act_clip_beta > 0 else '1'}):")
+        where = bpt_torch.act_shift_of(m.state_dict())
+        if where is not None:  # train.py --act-shift (outside MODEL.md): the shifts' size
+            for conv in bpt_torch.act_shift_layers(m, where):
+                name = next(n for n, mod in m.named_modules() if mod is conv)
+                sh = getattr(conv, bpt_torch.ACT_SHIFT_KEY).detach().abs()
+                print(f"  shift on {name + ' in':26s} mean|m| {float(sh.mean()):.4f}, "
+                      f"max|m| {float(sh.max()):.4f}")
         for name, r in zip(labels(m.cfg.n_sa), rec):
             ones = f", ones {100 * r['ones']:.1f} %" if "ones" in r else ""
             const = "" if " A (H)" in name else f", constant channels {100 * r['const']:.1f} %"
