@@ -32,6 +32,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 from test_vscale import _randomize, _randomize_block, _rel, _setup  # noqa: E402
+from torch_test import pytest_run, script_main  # noqa: E402
 
 
 def _set_shifts(torch, bt, m, where, seed):
@@ -158,24 +159,13 @@ def run():
 
 
 def test_shift():
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        import pytest
-        pytest.skip("torch is not installed")
-    run()
+    pytest_run(run)
 
 
 def main():
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        print("test_shift: torch is not installed; skipped")
-        return 0
-    run()
-    print("test_shift: ok (m = 0 unchanged; shifted binarizers by hand; tied under the flip; "
-          "kept by bake and export.load_trained, refused by export; a gradient)")
-    return 0
+    return script_main("test_shift", run,
+                       "m = 0 unchanged; shifted binarizers by hand; tied under the flip; "
+                       "kept by bake and export.load_trained, refused by export; a gradient")
 
 
 if __name__ == "__main__":

@@ -31,6 +31,9 @@ import sys
 import tempfile
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+from torch_test import pytest_run, script_main  # noqa: E402
 
 
 def _setup():
@@ -166,24 +169,13 @@ def run():
 
 
 def test_vscale():
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        import pytest
-        pytest.skip("torch is not installed")
-    run()
+    pytest_run(run)
 
 
 def main():
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        print("test_vscale: torch is not installed; skipped")
-        return 0
-    run()
-    print("test_vscale: ok (g = 0 unchanged; folded by bake, by hand and by export.load_trained, "
-          "plain and flip-equivariant; the log-scale gets a gradient)")
-    return 0
+    return script_main("test_vscale", run,
+                       "g = 0 unchanged; folded by bake, by hand and by export.load_trained, "
+                       "plain and flip-equivariant; the log-scale gets a gradient")
 
 
 if __name__ == "__main__":
