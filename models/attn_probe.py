@@ -75,6 +75,19 @@ def scale_v(m, factor):
     return m
 
 
+@torch.no_grad()
+def zero_shifts(m):
+    """m (a train.py --act-shift model) with every act shift set to 0 (in
+    place): the rest of its training without the shifts
+    (models/train_logs/shift.prereg.txt); ValueError if m has none."""
+    where = bpt_torch.act_shift_of(m.state_dict())
+    if where is None:
+        raise ValueError("the model has no act shifts")
+    for conv in bpt_torch.act_shift_layers(m, where):
+        getattr(conv, bpt_torch.ACT_SHIFT_KEY).zero_()
+    return m
+
+
 def test_submaps(ds, n):
     """n submaps of ds's test split, evenly spaced, as one (n, N, 3) tensor."""
     ents = ds.entries("test")
@@ -182,6 +195,9 @@ def main():
     ap.add_argument("--scale-v", type=float, default=None,
                     help="probe each model with every v_conv's weight and bias times this "
                          "factor, untrained (models/train_logs/lever.prereg.txt)")
+    ap.add_argument("--zero-shifts", action="store_true",
+                    help="probe each train.py --act-shift model with its shifts set to 0 "
+                         "(models/train_logs/shift.prereg.txt)")
     a = ap.parse_args()
     modes = [x.strip() for x in a.modes.split(",") if x.strip()]
     if not set(modes) <= {"trained", "self", "off"}:
@@ -198,6 +214,11 @@ def main():
                 ap.error(f"{path}: {e}")
         if a.scale_v is not None:
             scale_v(m, a.scale_v)
+        if a.zero_shifts:
+            try:
+                zero_shifts(m)
+            except ValueError as e:
+                ap.error(f"{path}: {e}")
         if a.attn_threshold is not None:
             m.cfg.attn_threshold = a.attn_threshold
         kind = "binary" if m.binary else "FP"

@@ -665,7 +665,7 @@ def enable_act_shift(model, where):
     (``beta = mean |X|`` unchanged), m = 0 at the start, so the model
     computes what it did. A learnable threshold per channel, like ReActNet's
     RSign. Why (models/train_logs/shift.prereg.txt): ``trans_conv``'s input
-    ``sign(x - R)`` is a presence bit, constant in 15-52 % of v8's channels
+    ``sign(x - R)`` is constant in 15-52 % of v8's channels
     (docs/MODEL-READING.md). In a flip-equivariant model m is tied across
     twin channels like a bias. In place; returns model."""
     from torch.nn.utils import parametrize
@@ -677,10 +677,15 @@ def enable_act_shift(model, where):
     return model
 
 
+def is_act_shift_name(name):
+    """True for a state-dict / parameter name of an act shift (plain, or the
+    free parameter of a flip-equivariant model's tied shift)."""
+    return name.endswith("." + ACT_SHIFT_KEY) or name.endswith(f".parametrizations.{ACT_SHIFT_KEY}.original")
+
+
 def act_shift_of(sd):
     """The enable_act_shift ``where`` of a state dict's model, or None."""
-    keys = [k for k in sd if k.endswith("." + ACT_SHIFT_KEY) or
-            k.endswith(f".parametrizations.{ACT_SHIFT_KEY}.original")]
+    keys = [k for k in sd if is_act_shift_name(k)]
     if not keys:
         return None
     trans, h = any("trans_conv" in k for k in keys), any("conv_fuse" in k for k in keys)

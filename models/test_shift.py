@@ -17,6 +17,8 @@ refuses it), so what is checked is that it computes what it says:
   a cloud turned by 180 degrees about z gives the same descriptor;
 * ``bake`` and ``export.load_trained`` (a train.py-style ``last.pt``) keep
   the shifts and compute the same descriptors; ``export.export`` refuses;
+* ``attn_probe.zero_shifts`` (``--zero-shifts``) gives back the descriptors
+  without shifts;
 * the shifts get a gradient in training.
 
 Without torch the test is skipped (exit 0 with a message), like test_parity.py.
@@ -38,12 +40,14 @@ from torch_test import pytest_run, script_main  # noqa: E402
 def _set_shifts(torch, bt, m, where, seed):
     """Random shifts on every layer of act_shift_layers (through the
     parametrization's free parameter where there is one)."""
+    from torch.nn.utils import parametrize
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for conv in bt.act_shift_layers(m, where):
-            par = conv.parametrizations[bt.ACT_SHIFT_KEY].original if hasattr(
-                conv, "parametrizations") and bt.ACT_SHIFT_KEY in conv.parametrizations else getattr(
-                conv, bt.ACT_SHIFT_KEY)
+            if parametrize.is_parametrized(conv, bt.ACT_SHIFT_KEY):
+                par = conv.parametrizations[bt.ACT_SHIFT_KEY].original
+            else:
+                par = getattr(conv, bt.ACT_SHIFT_KEY)
             par.copy_(torch.rand(par.shape, generator=g) * 0.6 - 0.2)
 
 
@@ -91,6 +95,7 @@ def _check_linear(torch, bt):
 
 def run():
     torch, bt, cfg, x = _setup()
+    import attn_probe
     import export
     _check_linear(torch, bt)
     turned = x * torch.tensor([-1.0, -1.0, 1.0])
@@ -120,6 +125,8 @@ def run():
             assert bt.act_shift_of(plain.state_dict()) == where, what
             with torch.no_grad():
                 assert _rel(plain(x, geo), d1) < 1e-5, f"bake keeps the shifts ({what})"
+                assert torch.equal(attn_probe.zero_shifts(plain)(x, geo), d0), \
+                    f"attn_probe.zero_shifts gives back the model without shifts ({what})"
             with tempfile.TemporaryDirectory() as tmp:
                 p = os.path.join(tmp, "last.pt")
                 torch.save({"model": m.state_dict(), "cfg": cfg.to_dict(), "binary": True,

@@ -46,8 +46,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 import bpt_torch  # noqa: E402
-from bpt_torch import (ACT_SHIFT_KEY, BPT, BPTConfig, V_SCALE_KEY, act_shift_of,  # noqa: E402
-                       bake, enable_act_shift, enable_v_scale, geometry,
+from bpt_torch import (BPT, BPTConfig, V_SCALE_KEY, act_shift_of, bake,  # noqa: E402
+                       enable_act_shift, enable_v_scale, geometry, is_act_shift_name,
                        has_v_scale, is_flip_equivariant, load_exported, make_flip_equivariant,
                        symmetrize_bn_stats)
 from pnv_dataset import PNVDataset, evaluate_recall  # noqa: E402
@@ -379,8 +379,8 @@ def main(argv=None):
                          "(following the schedule's shape)")
     ap.add_argument("--act-shift", choices=bpt_torch.ACT_SHIFT_WHERE, default=None,
                     help="OUTSIDE MODEL.md (not exported): a trainable per-channel shift on the "
-                         "input binarizer of trans_conv, or of every binary linear "
-                         "(bpt_torch.enable_act_shift)")
+                         "input binarizer of trans_conv (trans), of the layers with an H input (h), "
+                         "or of both (all) (bpt_torch.enable_act_shift)")
     ap.add_argument("--act-shift-lr", type=float, default=0.0,
                     help="the shifts' lr (following the schedule's shape; 0 = --lr)")
     ap.add_argument("--resume", default=None, help="last.pt to continue from")
@@ -490,8 +490,7 @@ def main(argv=None):
     n_par = sum(p.numel() for p in model.parameters())
     log(fh, f"{n_par} parameters")
     vs_par = [p_ for n_, p_ in model.named_parameters() if n_.endswith("." + V_SCALE_KEY)]
-    sh_par = [p_ for n_, p_ in model.named_parameters()
-              if n_.endswith("." + ACT_SHIFT_KEY) or n_.endswith(f".{ACT_SHIFT_KEY}.original")]
+    sh_par = [p_ for n_, p_ in model.named_parameters() if is_act_shift_name(n_)]
     own_ids = {id(p_) for p_ in vs_par + sh_par}
     groups = [{"params": [p_ for p_ in model.parameters() if id(p_) not in own_ids], "lr_mult": 1.0}]
     if vs_par:
