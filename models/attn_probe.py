@@ -32,6 +32,7 @@ token (a column sums to 1), and the probe shows which one it is.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 
@@ -160,9 +161,29 @@ class Ablate:
         return False
 
 
+def yaw_rotate(x, deg):
+    """Clouds ``x`` (..., N, 3) rotated by ``deg`` degrees about z."""
+    t = math.radians(deg)
+    c, s = math.cos(t), math.sin(t)
+    rot = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=x.dtype)
+    return x @ rot.T
+
+
 @torch.no_grad()
-def recall_at_1(model, ds, mode):
-    """Test-split recall@1 of ``ds`` (PyTorch eval mode) under Ablate(mode)."""
+def describe_views(model, x, views=None):
+    """Descriptors of clouds ``x``; with ``views`` (yaw angles in degrees),
+    the mean of the descriptors of ``x`` rotated by each angle (outside
+    MODEL.md: a probe of how much of the descriptor depends on the view)."""
+    if not views:
+        return model(x)
+    return torch.stack([model(yaw_rotate(x, d)) for d in views]).mean(0)
+
+
+@torch.no_grad()
+def recall(model, ds, mode="trained", views=None):
+    """Test-split recall figures of ``ds`` (PyTorch eval mode, the dict of
+    pnv_dataset.evaluate_recall) under Ablate(mode), with each descriptor
+    from describe_views(model, x, views)."""
     ents = ds.entries("test")
     descs, locs = [], []
     with Ablate(mode, model.binary):
@@ -171,10 +192,15 @@ def recall_at_1(model, ds, mode):
             out = []
             for s in range(0, len(sel), 32):
                 x = torch.from_numpy(np.stack([ds.load_submap(e.path) for e in sel[s:s + 32]]))
-                out.append(model(x).numpy())
+                out.append(describe_views(model, x, views).numpy())
             descs.append(np.concatenate(out))
             locs.append(np.array([[e.northing, e.easting] for e in sel]))
-    return evaluate_recall(descs, locs, 25.0)["recall_at_1"]
+    return evaluate_recall(descs, locs, 25.0)
+
+
+def recall_at_1(model, ds, mode):
+    """Test-split recall@1 of ``ds`` (PyTorch eval mode) under Ablate(mode)."""
+    return recall(model, ds, mode)["recall_at_1"]
 
 
 def main():
@@ -198,7 +224,13 @@ def main():
     ap.add_argument("--zero-shifts", action="store_true",
                     help="probe each train.py --act-shift model with its shifts set to 0 "
                          "(models/train_logs/shift.prereg.txt)")
+    ap.add_argument("--yaw-views", default=None,
+                    help="with --recall: also recall@1 and @1%% (trained) with each descriptor "
+                         "the mean over the cloud rotated by these yaw angles, in degrees, "
+                         "comma-separated, e.g. 0,10,-10 (outside MODEL.md; "
+                         "models/train_logs/fuse2048.prereg.txt)")
     a = ap.parse_args()
+    views = [float(v) for v in a.yaw_views.split(",")] if a.yaw_views else None
     modes = [x.strip() for x in a.modes.split(",") if x.strip()]
     if not set(modes) <= {"trained", "self", "off"}:
         ap.error(f"--modes {a.modes}: each one of trained, self, off")
@@ -233,6 +265,10 @@ def main():
         if a.recall:
             figs = {mode: recall_at_1(m, ds, mode) for mode in modes}
             print("  recall@1: " + ", ".join(f"{k} {v:.2f} %" for k, v in figs.items()))
+            if views:
+                r = recall(m, ds, "trained", views)
+                print(f"  mean over yaw views {a.yaw_views}: recall@1 {r['recall_at_1']:.2f} %, "
+                      f"recall@1% {r['recall_at_1pct']:.2f} %")
     return 0
 
 

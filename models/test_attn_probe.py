@@ -22,7 +22,10 @@ that the attention is not degenerate), binary and FP:
 * leaving a context restores the model's computation;
 * ``as_variant`` ("shared" unchanged, "real_attn" changes a binary model's
   descriptors, "binary_map" refused for a binary model) and ``scale_v``
-  (weights and biases scaled, descriptors changed).
+  (weights and biases scaled, descriptors changed);
+* ``yaw_rotate`` and ``describe_views`` (``--yaw-views``: no view or the
+  view 0 is the model's descriptor, two views their mean; 0 and 180 on a
+  flip-equivariant FP model its descriptor).
 
 Without torch the test is skipped (exit 0 with a message), like test_parity.py.
 """
@@ -143,6 +146,31 @@ def check_as_variant(ap, tw):
         raise AssertionError("binary_map is for FP models only")
 
 
+def check_views(ap, tw):
+    """``yaw_rotate`` turns x into y; ``describe_views`` without views or
+    with the single view 0 is the model's descriptor, with two views the
+    mean of the two (which differs from the first, so the check can fail);
+    on a flip-equivariant FP model the views 0 and 180 give its descriptor."""
+    import torch
+
+    bt = ap.bpt_torch
+    p = torch.tensor([[[1.0, 0.0, 0.5]]])
+    assert torch.allclose(ap.yaw_rotate(p, 90.0), torch.tensor([[[0.0, 1.0, 0.5]]]), atol=1e-6)
+    x = tw._clouds()
+    m = tw._calibrated(tw._model(bt, True, False, seed=33), x).eval()
+    with torch.no_grad():
+        d = m(x)
+        assert torch.equal(ap.describe_views(m, x), d)
+        assert torch.equal(ap.describe_views(m, x, [0.0]), d)
+        two = ap.describe_views(m, x, [0.0, 10.0])
+        assert torch.allclose(two, 0.5 * (d + m(ap.yaw_rotate(x, 10.0))), rtol=1e-6, atol=1e-7)
+        assert _rel(d, two) > 1e-6, "a second view changed nothing"
+        f = tw._model(bt, False, True, seed=34)
+        df = f(x)
+        assert _rel(df, ap.describe_views(f, x, [0.0, 180.0])) < 1e-4
+        assert _rel(df, ap.describe_views(f, x, [0.0, 10.0])) > 1e-6
+
+
 def run_all(report=None):
     """Every check; False without torch. ``report`` gets a line per model."""
     mods = _modules()
@@ -154,6 +182,7 @@ def run_all(report=None):
         if report is not None:
             report(f"binary={binary!s:5}: sa1 {rows[0]}")
     check_as_variant(ap, tw)
+    check_views(ap, tw)
     return True
 
 
