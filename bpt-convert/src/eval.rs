@@ -154,6 +154,12 @@ pub struct EvalArgs {
     /// sector keys (the authors' code).
     #[arg(long)]
     pub sc_all_shifts: bool,
+    /// Describe every submap as the mean of its descriptors turned by these
+    /// yaw angles (degrees, comma-separated, e.g. `0,10,-10`;
+    /// `Model::describe_views`, outside the model contract). Default: one
+    /// view, the contract's descriptor.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    pub yaw_views: Option<Vec<f32>>,
 }
 
 /// One submap of a run.
@@ -814,6 +820,23 @@ pub fn describe_dataset(
     threads: usize,
     progress: bool,
 ) -> Result<Described> {
+    describe_dataset_views(model, ds, baseline, threads, progress, None)
+}
+
+/// [`describe_dataset`], each descriptor the mean over the yaw views `yaws`
+/// (radians; `Model::describe_views`) when given.
+pub fn describe_dataset_views(
+    model: &Model<'_>,
+    ds: &Dataset,
+    baseline: BaselineKind,
+    threads: usize,
+    progress: bool,
+    yaws: Option<&[f32]>,
+) -> Result<Described> {
+    let arena_for = |n: usize| match yaws {
+        Some(_) => model.arena_bytes_views(n),
+        None => model.arena_bytes(n),
+    };
     let jobs: Vec<(usize, usize)> = ds
         .runs
         .iter()
@@ -843,15 +866,17 @@ pub fn describe_dataset(
             let sm = &ds.runs[r].database[i];
             let pts = cloud::read_cloud(&sm.path, CloudFormat::Auto)
                 .with_context(|| format!("reading {}", sm.path.display()))?;
-            let need = model.arena_bytes(pts.len());
+            let need = arena_for(pts.len());
             if arena.len() < need {
                 arena.resize(need, 0);
             }
             let mut desc = vec![0f32; model.d_out()];
             let t0 = Instant::now();
-            model
-                .describe(&pts, &mut arena, &mut desc)
-                .map_err(|e| anyhow!("{}: {e}", sm.path.display()))?;
+            match yaws {
+                Some(y) => model.describe_views(&pts, y, &mut arena, &mut desc),
+                None => model.describe(&pts, &mut arena, &mut desc),
+            }
+            .map_err(|e| anyhow!("{}: {e}", sm.path.display()))?;
             let tb = t0.elapsed();
             let t1 = Instant::now();
             let base = match baseline {
@@ -930,7 +955,7 @@ pub fn describe_dataset(
         wall,
         count: jobs.len(),
         points,
-        arena_bytes: model.arena_bytes(points.max(1)),
+        arena_bytes: arena_for(points.max(1)),
     })
 }
 
@@ -1137,7 +1162,11 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         );
     }
     let threads = worker_count(args.threads);
-    let d = describe_dataset(&model, &ds, args.baseline, threads, true)?;
+    let yaws: Option<Vec<f32>> = args
+        .yaw_views
+        .as_ref()
+        .map(|v| v.iter().map(|d| d.to_radians()).collect());
+    let d = describe_dataset_views(&model, &ds, args.baseline, threads, true, yaws.as_deref())?;
     let t_rank = Instant::now();
     let bpt = evaluate_vectors(&ds, &d.bpt, args.positive_radius, threads);
     let rank_bpt = t_rank.elapsed();
@@ -1180,6 +1209,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             "ranking_s": (rank_bpt.as_secs_f64() * 1e3).round() / 1e3,
             "arena_bytes": d.arena_bytes,
             "blob_bytes": bytes.bytes().len(),
+            "yaw_views_deg": args.yaw_views,
         });
         if let serde_json::Value::Object(m) = &mut o {
             if let serde_json::Value::Object(r) = bpt.to_json() {
@@ -1226,6 +1256,12 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             ms(d.bpt_time, d.count),
             d.arena_bytes
         );
+        if let Some(v) = &args.yaw_views {
+            outln!(
+                "each descriptor is the mean over the yaw views {v:?} degrees \
+                 (describe_views, outside the model contract)"
+            );
+        }
         outln!(
             "{} queries evaluated over {} (database, query) run pairs ({} skipped without a positive \
              within {} m; 1% = {:.1} candidates)",

@@ -43,6 +43,14 @@ pub enum Error {
     },
     /// The computation overflowed to a non-finite value (weights or input too large).
     NonFinite,
+    /// [`crate::Model::describe_views`] was given no views, more than
+    /// [`crate::views::MAX_VIEWS`], or a non-finite angle.
+    BadViews {
+        /// Views given.
+        count: usize,
+        /// Index of the first non-finite angle (`None`: the count is wrong).
+        index: Option<usize>,
+    },
 }
 
 impl fmt::Display for Error {
@@ -69,6 +77,14 @@ impl fmt::Display for Error {
                 )
             }
             Self::NonFinite => write!(f, "computation produced a non-finite value"),
+            Self::BadViews { count, index } => match index {
+                Some(i) => write!(f, "view angle {i} of {count} is not finite"),
+                None => write!(
+                    f,
+                    "{count} views given, between 1 and {} needed",
+                    crate::views::MAX_VIEWS
+                ),
+            },
         }
     }
 }

@@ -13,6 +13,7 @@
 //! | 1. embedding, 2-4. FPS + kNN grouping, local ops | [`fps`], [`knn`], `group` |
 //! | 5. binary transformer, offset attention | `transformer`, [`binary_linear`] |
 //! | 6-7. conv_fuse, max-pool, head | `transformer` |
+//! | the mean over a few yaw views (outside the contract, opt-in) | [`views`] |
 //! | loop closure | [`placedb`] |
 //!
 //! ```no_run
@@ -41,6 +42,7 @@ mod model;
 pub mod placedb;
 pub mod submap;
 mod transformer;
+pub mod views;
 
 pub use bpt_core::{ModelConfig, Precision};
 pub use error::Error;
