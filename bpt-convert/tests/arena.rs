@@ -148,23 +148,7 @@ fn bad_points_and_output_length_are_errors() {
 /// The fast plan (per-point `U f_j` tables) gives the compact plan's result bit for bit.
 #[test]
 fn fast_plan_is_bit_identical() {
-    for (ckpt, opts, path) in [
-        (
-            "small.safetensors",
-            small_opts(Precision::Binary),
-            "tests/fixtures/clouds/small_dupes_256.npy",
-        ),
-        (
-            "small.safetensors",
-            small_opts(Precision::Fp),
-            "tests/fixtures/clouds/small_scene_256.npy",
-        ),
-        (
-            "default.safetensors",
-            default_opts(Precision::Binary),
-            "tests/fixtures/clouds/blobs_5000.npy",
-        ),
-    ] {
+    for (ckpt, opts, path) in three_models() {
         let bytes = blob(ckpt, &opts);
         let model = bpt_rt::Model::from_bytes(bytes.bytes()).unwrap();
         let points = cloud(path);

@@ -56,6 +56,29 @@ pub fn default_opts(precision: Precision) -> Options {
     }
 }
 
+/// Three (checkpoint, options, cloud) cases covering the small binary, the
+/// small fp and the default binary model, for tests that compare two ways
+/// of computing the same descriptor.
+pub fn three_models() -> [(&'static str, Options, &'static str); 3] {
+    [
+        (
+            "small.safetensors",
+            small_opts(Precision::Binary),
+            "tests/fixtures/clouds/small_dupes_256.npy",
+        ),
+        (
+            "small.safetensors",
+            small_opts(Precision::Fp),
+            "tests/fixtures/clouds/small_scene_256.npy",
+        ),
+        (
+            "default.safetensors",
+            default_opts(Precision::Binary),
+            "tests/fixtures/clouds/blobs_5000.npy",
+        ),
+    ]
+}
+
 /// Converts a fixture checkpoint in memory.
 pub fn blob(ckpt: &str, opts: &Options) -> AlignedBytes {
     let ck = Checkpoint::load(&root().join("tests/fixtures/ckpt").join(ckpt))

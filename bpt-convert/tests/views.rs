@@ -45,23 +45,7 @@ fn bits(v: &[f32]) -> Vec<u32> {
 
 #[test]
 fn views_equal_the_naive_mean_and_view_zero_is_describe() {
-    for (ckpt, opts, path) in [
-        (
-            "small.safetensors",
-            small_opts(Precision::Binary),
-            "tests/fixtures/clouds/small_scene_256.npy",
-        ),
-        (
-            "small.safetensors",
-            small_opts(Precision::Fp),
-            "tests/fixtures/clouds/small_uniform_256.npy",
-        ),
-        (
-            "default.safetensors",
-            default_opts(Precision::Binary),
-            "tests/fixtures/clouds/blobs_5000.npy",
-        ),
-    ] {
+    for (ckpt, opts, path) in three_models() {
         let bytes = blob(ckpt, &opts);
         let model = Model::from_bytes(bytes.bytes()).unwrap();
         let points = cloud(path);
