@@ -12,7 +12,9 @@
 //! blob is `Misaligned`; `describe` with an arena of exactly
 //! `arena_bytes(n)` never reports `ArenaTooSmall`, one byte less always
 //! does, and nothing past the arena is written; a successful descriptor is
-//! finite and has `d_out` values.
+//! finite and has `d_out` values; `describe_views` with the view 0 gives it
+//! bit for bit, and with turned views needs no more than
+//! `arena_bytes_views(n)` and writes nothing past it.
 #![no_main]
 
 use bpt_convert::blobfile::AlignedBytes;
@@ -57,6 +59,7 @@ fn run(model: &Model<'_>, points: &[[f32; 3]]) {
     match r {
         Ok(()) => {
             assert!(out.iter().all(|v| v.is_finite()), "non-finite descriptor");
+            views(model, points, &out);
             if need > 0 {
                 let r = model.describe(points, &mut arena[..need - 1], &mut out);
                 assert!(
@@ -68,6 +71,36 @@ fn run(model: &Model<'_>, points: &[[f32; 3]]) {
         }
         Err(Error::TooFewPoints { .. } | Error::BadPoint { .. } | Error::NonFinite) => {}
         Err(e) => panic!("unexpected error from describe: {e:?}"),
+    }
+}
+
+/// `describe_views` on a cloud `describe` accepted (its descriptor `one`):
+/// the view 0 alone is `one` bit for bit; a turned view with an arena of
+/// exactly `arena_bytes_views(n)` is never `ArenaTooSmall`, writes nothing
+/// past the arena, and is finite when it succeeds.
+fn views(model: &Model<'_>, points: &[[f32; 3]], one: &[f32]) {
+    let n = points.len();
+    let need = model.arena_bytes_views(n);
+    if need > MAX_ARENA {
+        return;
+    }
+    let mut arena = vec![CANARY; need + 64];
+    let mut out = vec![0f32; model.d_out()];
+    let r = model.describe_views(points, &[0.0], &mut arena[..need], &mut out);
+    assert!(r.is_ok(), "view 0 failed where describe succeeded: {r:?}");
+    assert!(
+        out.iter().zip(one).all(|(a, b)| a.to_bits() == b.to_bits()),
+        "view 0 is not describe"
+    );
+    let r = model.describe_views(points, &[0.7, -0.3], &mut arena[..need], &mut out);
+    assert!(
+        arena[need..].iter().all(|&b| b == CANARY),
+        "describe_views wrote past the arena"
+    );
+    match r {
+        Ok(()) => assert!(out.iter().all(|v| v.is_finite()), "non-finite views"),
+        Err(Error::BadPoint { .. } | Error::NonFinite) => {}
+        Err(e) => panic!("unexpected error from describe_views: {e:?}"),
     }
 }
 
