@@ -12,7 +12,7 @@ use common::*;
 
 /// The naive twin: each view rotated here, described, summed, divided.
 fn naive(model: &Model<'_>, points: &[[f32; 3]], yaws: &[f32]) -> Vec<f32> {
-    let mut sum = vec![0f32; model.d_out()];
+    let mut sum: Vec<f32> = Vec::new();
     for &y in yaws {
         let (s, c) = (libm::sinf(y), libm::cosf(y));
         let turned: Vec<[f32; 3]> = if y == 0.0 {
@@ -23,8 +23,13 @@ fn naive(model: &Model<'_>, points: &[[f32; 3]], yaws: &[f32]) -> Vec<f32> {
                 .map(|p| [c * p[0] - s * p[1], s * p[0] + c * p[1], p[2]])
                 .collect()
         };
-        for (a, v) in sum.iter_mut().zip(describe(model, &turned)) {
-            *a += v;
+        let d = describe(model, &turned);
+        if sum.is_empty() {
+            sum = d;
+        } else {
+            for (a, v) in sum.iter_mut().zip(d) {
+                *a += v;
+            }
         }
     }
     sum.iter().map(|a| a / yaws.len() as f32).collect()

@@ -11,8 +11,8 @@
 //! Each view is computed by [`Model::describe`] on a rotated copy of the
 //! cloud, `(c x - s y, s x + c y, z)` with `c = cos(yaw)`, `s = sin(yaw)`
 //! (`libm`, the same bits on every target), in the caller's arena; the
-//! descriptors are summed in view order and the sum divided by the number of
-//! views. The view `0.0` rotates nothing, so `describe_views(p, &[0.0])` is
+//! descriptors are summed in view order (starting from the first view's) and
+//! the sum divided by the number of views. The view `0.0` rotates nothing, so `describe_views(p, &[0.0])` is
 //! `describe(p)` bit for bit.
 
 use crate::arena::ALIGN;
@@ -110,8 +110,7 @@ impl<'a> Model<'a> {
             bytemuck::try_cast_slice_mut(&mut copy[..n * 12]).map_err(|_| too_small)?;
         let sum: &mut [f32] =
             bytemuck::try_cast_slice_mut(&mut sum[..d_out * 4]).map_err(|_| too_small)?;
-        sum.fill(0.0);
-        for &yaw in yaws {
+        for (v, &yaw) in yaws.iter().enumerate() {
             let (s, c) = (libm::sinf(yaw), libm::cosf(yaw));
             if s == 0.0 && c == 1.0 {
                 // no rotation: the points as given (not `1 x - 0 y`, which
@@ -123,8 +122,13 @@ impl<'a> Model<'a> {
                 }
             }
             self.describe(copy, rest, out)?;
-            for (a, &v) in sum.iter_mut().zip(out.iter()) {
-                *a += v;
+            if v == 0 {
+                // the first view as it is (not 0.0 + x, which turns -0.0 into +0.0)
+                sum.copy_from_slice(out);
+            } else {
+                for (a, &x) in sum.iter_mut().zip(out.iter()) {
+                    *a += x;
+                }
             }
         }
         let k = yaws.len() as f32;
