@@ -100,6 +100,12 @@ impl<'a> Carver<'a> {
         }
     }
 
+    /// The memory not carved yet (empty for a counting carver), for a
+    /// caller that hands it on whole.
+    pub fn into_rest(self) -> &'a mut [u8] {
+        self.buf.unwrap_or_default()
+    }
+
     /// Records the peak of a finished sub-carver.
     pub fn join(&mut self, sub_peak: usize) {
         self.peak = self.peak.max(sub_peak);

@@ -12,18 +12,24 @@
 //! cloud, `(c x - s y, s x + c y, z)` with `c = cos(yaw)`, `s = sin(yaw)`
 //! (`libm`, the same bits on every target), in the caller's arena; the
 //! descriptors are summed in view order (starting from the first view's) and
-//! the sum divided by the number of views. The view `0.0` rotates nothing, so `describe_views(p, &[0.0])` is
-//! `describe(p)` bit for bit.
+//! the sum divided by the number of views. The view `0.0` rotates nothing,
+//! so `describe_views(p, &[0.0])` is `describe(p)` bit for bit.
 
-use crate::arena::ALIGN;
+use crate::arena::{Carver, ALIGN};
 use crate::error::Error;
 use crate::model::Model;
 
 /// Largest number of views [`Model::describe_views`] takes.
 pub const MAX_VIEWS: usize = 64;
 
-fn align_up(n: usize) -> Option<usize> {
-    n.checked_add(ALIGN - 1).map(|v| v / ALIGN * ALIGN)
+/// The rotated copy of the cloud and the sum of the descriptors, carved
+/// off the front of the arena (the same code counts and carves).
+fn carve_views<'c>(
+    c: &mut Carver<'c>,
+    n: usize,
+    d_out: usize,
+) -> Result<(&'c mut [[f32; 3]], &'c mut [f32]), Error> {
+    Ok((c.take(n)?, c.take(d_out)?))
 }
 
 impl<'a> Model<'a> {
@@ -31,11 +37,10 @@ impl<'a> Model<'a> {
     /// single-view arena for `n` points: the rotated copy of the cloud and
     /// the sum of the descriptors (`usize::MAX` on overflow).
     pub fn views_extra_bytes(&self, n: usize) -> usize {
-        let copy = n.checked_mul(12).and_then(align_up);
-        let sum = self.d_out().checked_mul(4).and_then(align_up);
-        match (copy, sum) {
-            (Some(a), Some(b)) => a.saturating_add(b).saturating_add(ALIGN),
-            _ => usize::MAX,
+        let mut c = Carver::counting();
+        match carve_views(&mut c, n, self.d_out()) {
+            Ok(_) => c.used().saturating_add(ALIGN),
+            Err(_) => usize::MAX,
         }
     }
 
@@ -94,22 +99,13 @@ impl<'a> Model<'a> {
             });
         }
         let skip = arena.as_ptr().align_offset(ALIGN).min(ALIGN);
-        let too_small = Error::ArenaTooSmall {
-            needed,
-            got: arena.len(),
-        };
-        let arena = arena.get_mut(skip..).ok_or(too_small)?;
-        let copy_bytes = align_up(n * 12).ok_or(too_small)?;
-        let sum_bytes = align_up(d_out * 4).ok_or(too_small)?;
-        if arena.len() < copy_bytes + sum_bytes {
-            return Err(too_small);
-        }
-        let (copy, rest) = arena.split_at_mut(copy_bytes);
-        let (sum, rest) = rest.split_at_mut(sum_bytes);
-        let copy: &mut [[f32; 3]] =
-            bytemuck::try_cast_slice_mut(&mut copy[..n * 12]).map_err(|_| too_small)?;
-        let sum: &mut [f32] =
-            bytemuck::try_cast_slice_mut(&mut sum[..d_out * 4]).map_err(|_| too_small)?;
+        let got = arena.len();
+        let arena = arena
+            .get_mut(skip..)
+            .ok_or(Error::ArenaTooSmall { needed, got })?;
+        let mut c = Carver::new(arena);
+        let (copy, sum) = carve_views(&mut c, n, d_out)?;
+        let rest = c.into_rest();
         for (v, &yaw) in yaws.iter().enumerate() {
             let (s, c) = (libm::sinf(yaw), libm::cosf(yaw));
             if s == 0.0 && c == 1.0 {
