@@ -78,6 +78,12 @@ pub struct DemoArgs {
     /// Print one JSON object (the summary and every closure) instead of text.
     #[arg(long)]
     pub json: bool,
+    /// Describe every submap as the mean of its descriptors turned by these
+    /// yaw angles (degrees, comma-separated, e.g. `0,10,-10`;
+    /// `Model::describe_views`, outside the model contract; one describe per
+    /// view). Default: one view, the contract's descriptor.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    pub yaw_views: Option<Vec<f32>>,
 }
 
 /// One ground-truth pose.
@@ -238,7 +244,7 @@ impl Threshold {
 }
 
 /// Demo settings.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub struct DemoConfig {
     /// Frames excluded from a query.
     pub exclude: usize,
@@ -246,6 +252,9 @@ pub struct DemoConfig {
     pub threshold: Threshold,
     /// Ground-truth radius, metres.
     pub gt_radius: f64,
+    /// Yaw views in radians (`Model::describe_views`); `None`: one view,
+    /// `Model::describe`.
+    pub yaws: Option<Vec<f32>>,
 }
 
 /// Runs loop closure over `seq` (see the module documentation).
@@ -278,15 +287,20 @@ fn run_db<const D: usize, const W: usize>(
     let r2 = cfg.gt_radius * cfg.gt_radius;
     let near = |a: &Pose, b: &Pose| (a.x - b.x).powi(2) + (a.y - b.y).powi(2) <= r2;
     for (i, pts) in seq.submaps.iter().enumerate() {
-        let need = model.arena_bytes(pts.len());
+        let need = match cfg.yaws {
+            Some(_) => model.arena_bytes_views(pts.len()),
+            None => model.arena_bytes(pts.len()),
+        };
         max_arena = max_arena.max(need);
         if arena.len() < need {
             arena.resize(need, 0);
         }
         let t0 = Instant::now();
-        model
-            .describe(pts, &mut arena, &mut out)
-            .map_err(|e| anyhow!("frame {i}: {e}"))?;
+        match &cfg.yaws {
+            Some(y) => model.describe_views(pts, y, &mut arena, &mut out),
+            None => model.describe(pts, &mut arena, &mut out),
+        }
+        .map_err(|e| anyhow!("frame {i}: {e}"))?;
         t_desc += t0.elapsed();
         let mut desc = [0f32; D];
         desc[..out.len()].copy_from_slice(&out);
@@ -524,6 +538,10 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         exclude: args.exclude,
         threshold,
         gt_radius: args.gt_radius,
+        yaws: args
+            .yaw_views
+            .as_ref()
+            .map(|v| v.iter().map(|d| d.to_radians()).collect()),
     };
     let t_all = Instant::now();
     let rep = run_loop_closure(&model, &seq, &cfg)?;
@@ -588,6 +606,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
                 "exclude_recent": args.exclude,
                 "threshold": rule,
                 "gt_radius_m": args.gt_radius,
+                "yaw_views_deg": args.yaw_views,
                 "revisiting_frames": rep.n_revisits,
                 "closures": rep.closures.iter().map(|c| json!({
                     "frame": c.frame, "matched": c.matched, "distance": c.distance,

@@ -134,6 +134,11 @@ enum Cmd {
         /// dropped): build the submap first (default submap options).
         #[arg(long)]
         raw: bool,
+        /// Each descriptor the mean over these yaw views (degrees,
+        /// comma-separated, e.g. `0,10,-10`; `Model::describe_views`, outside
+        /// the model contract). Default: one view, the contract's descriptor.
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        yaw_views: Option<Vec<f32>>,
     },
     /// Raw LiDAR scan(s) to one PointNetVLAD submap (accumulated with --poses).
     Submap(bpt_convert::submap_cmd::SubmapArgs),
@@ -263,7 +268,16 @@ fn run(cli: Cli) -> Result<()> {
             reference,
             kitti,
             raw,
-        } => cmd_describe(&model, &clouds, json, reference, kitti, raw),
+            yaw_views,
+        } => cmd_describe(
+            &model,
+            &clouds,
+            json,
+            reference,
+            kitti,
+            raw,
+            yaw_views.as_deref(),
+        ),
         Cmd::Submap(a) => bpt_convert::submap_cmd::run(&a),
         Cmd::Dataset(a) => bpt_convert::dataset::run(&a),
     }
@@ -328,7 +342,12 @@ fn cmd_describe(
     use_reference: bool,
     kitti: bool,
     raw: bool,
+    yaw_views_deg: Option<&[f32]>,
 ) -> Result<()> {
+    if use_reference && yaw_views_deg.is_some() {
+        bail!("--yaw-views runs on the runtime only, not with --reference");
+    }
+    let yaws: Option<Vec<f32>> = yaw_views_deg.map(|v| v.iter().map(|d| d.to_radians()).collect());
     let bytes = load_model(model_path)?;
     let model = Model::from_bytes(bytes.bytes()).map_err(|e| anyhow::anyhow!("{e}"))?;
     let mut arena = Vec::new();
@@ -355,24 +374,28 @@ fn cmd_describe(
             desc = reference::describe(model.blob(), &points);
         } else {
             // The fast plan (same result) while its tables stay modest.
-            let fast = model.arena_bytes_fast(points.len());
-            let need = if fast <= 256 << 20 {
-                fast
-            } else {
-                model.arena_bytes(points.len())
+            let n = points.len();
+            let (fast, compact) = match yaws {
+                Some(_) => (model.arena_bytes_views_fast(n), model.arena_bytes_views(n)),
+                None => (model.arena_bytes_fast(n), model.arena_bytes(n)),
             };
+            let need = if fast <= 256 << 20 { fast } else { compact };
             if arena.len() < need {
                 arena.resize(need, 0);
             }
-            model
-                .describe(&points, &mut arena, &mut desc)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            match &yaws {
+                Some(y) => model.describe_views(&points, y, &mut arena, &mut desc),
+                None => model.describe(&points, &mut arena, &mut desc),
+            }
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         }
         if json {
-            outln!(
-                "{}",
-                serde_json::json!({ "cloud": path.to_string_lossy(), "descriptor": desc })
-            );
+            let mut line =
+                serde_json::json!({ "cloud": path.to_string_lossy(), "descriptor": desc });
+            if let Some(v) = yaw_views_deg {
+                line["yaw_views_deg"] = serde_json::json!(v);
+            }
+            outln!("{line}");
         } else {
             let vals: Vec<String> = desc.iter().map(|v| format!("{v:.6}")).collect();
             outln!("{}: {}", path.display(), vals.join(" "));

@@ -502,6 +502,7 @@ fn demo_on_a_tiny_sequence() {
         exclude: 4,
         threshold: Threshold::Ratio(0.5),
         gt_radius: 10.0,
+        yaws: None,
     };
     let rep = demo::run_loop_closure(&model, &seq, &cfg).unwrap();
     // Frames 16..26 revisit places 0..10; nothing else is
@@ -532,7 +533,7 @@ fn demo_on_a_tiny_sequence() {
         &seq,
         &DemoConfig {
             threshold: Threshold::Absolute(-1.0),
-            ..cfg
+            ..cfg.clone()
         },
     )
     .unwrap();
@@ -541,6 +542,66 @@ fn demo_on_a_tiny_sequence() {
     let sw = demo::sweep(&rep, true);
     let all_correct = rep.frames.iter().filter(|f| f.best_correct).count();
     assert!((sw.last().unwrap().1 - all_correct as f64 / 10.0).abs() < 1e-12);
+
+    // Yaw views: the view 0 alone is the single-view run, bit for bit.
+    let one = demo::run_loop_closure(
+        &model,
+        &seq,
+        &DemoConfig {
+            yaws: Some(vec![0.0]),
+            ..cfg.clone()
+        },
+    )
+    .unwrap();
+    assert_eq!(one.frames, rep.frames);
+    assert_eq!(one.arena_bytes, model.arena_bytes_views(256));
+    // Three views: every frame's nearest eligible entry is the brute-force
+    // nearest over descriptors computed with describe_views directly.
+    let yaws = [0.0f32, 10f32.to_radians(), -10f32.to_radians()];
+    let views = demo::run_loop_closure(
+        &model,
+        &seq,
+        &DemoConfig {
+            yaws: Some(yaws.to_vec()),
+            ..cfg.clone()
+        },
+    )
+    .unwrap();
+    let mut arena = vec![0u8; model.arena_bytes_views(256)];
+    let descs: Vec<Vec<f32>> = seq
+        .submaps
+        .iter()
+        .map(|p| {
+            let mut d = vec![0f32; model.d_out()];
+            model.describe_views(p, &yaws, &mut arena, &mut d).unwrap();
+            d
+        })
+        .collect();
+    let l2 = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y) * (x - y))
+            .sum::<f32>()
+            .sqrt()
+    };
+    for f in &views.frames {
+        let want = (0..(f.frame.saturating_sub(cfg.exclude)))
+            .map(|j| (j, l2(&descs[f.frame], &descs[j])))
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        match (f.best, want) {
+            (None, None) => {}
+            (Some((j, d, _)), Some((wj, wd))) => {
+                assert_eq!(j, wj, "frame {}", f.frame);
+                assert!(
+                    (d - wd).abs() <= 1e-4 * wd.max(1.0),
+                    "frame {}: {d} vs {wd}",
+                    f.frame
+                );
+            }
+            (got, want) => panic!("frame {}: {got:?} vs {want:?}", f.frame),
+        }
+    }
+    assert_ne!(views.frames, rep.frames, "the views changed nothing");
 
     // The CLI draws the PNG and prints the summary.
     let model_path = dir.join("small.bpt");
@@ -574,6 +635,15 @@ fn demo_on_a_tiny_sequence() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["frames"], 26);
     assert_eq!(v["revisiting_frames"], 10);
+    assert!(v["yaw_views_deg"].is_null());
+    let out = run_ok(
+        bin()
+            .args(["demo", "--json", "--yaw-views", "0,10,-10"])
+            .args(demo_args),
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["yaw_views_deg"], serde_json::json!([0.0, 10.0, -10.0]));
+    assert_eq!(v["arena_bytes"], model.arena_bytes_views(256));
     // A missing model is a clear error.
     let e = run_err(bin().args([
         "demo",

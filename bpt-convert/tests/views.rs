@@ -153,3 +153,46 @@ fn views_arena_and_errors() {
     )
     .is_empty());
 }
+
+/// `bpt-convert describe --yaw-views` prints the naive mean (degrees in,
+/// the same radians as `to_radians`), says which views in its JSON, and
+/// refuses `--reference` (the float reference has no views).
+#[test]
+fn describe_cli_yaw_views() {
+    let (ckpt, opts, path) = three_models()[0].clone();
+    let bytes = blob(ckpt, &opts);
+    let model = Model::from_bytes(bytes.bytes()).unwrap();
+    let dir = std::env::temp_dir().join(format!("bpt-views-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let model_path = dir.join("small.bpt");
+    std::fs::write(&model_path, bytes.bytes()).unwrap();
+    let cloud_path = root().join(path);
+    let out = run_ok(bin().args([
+        "describe",
+        model_path.to_str().unwrap(),
+        cloud_path.to_str().unwrap(),
+        "--json",
+        "--yaw-views",
+        "0,10,-10",
+    ]));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["yaw_views_deg"], serde_json::json!([0.0, 10.0, -10.0]));
+    let got: Vec<f32> = v["descriptor"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap() as f32)
+        .collect();
+    let yaws = [0f32, 10f32.to_radians(), -10f32.to_radians()];
+    assert_eq!(bits(&got), bits(&naive(&model, &cloud(path), &yaws)));
+    let e = run_err(bin().args([
+        "describe",
+        model_path.to_str().unwrap(),
+        cloud_path.to_str().unwrap(),
+        "--reference",
+        "--yaw-views",
+        "0,10",
+    ]));
+    assert!(e.contains("--yaw-views"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
