@@ -159,7 +159,7 @@ fn views_arena_and_errors() {
 /// refuses `--reference` (the float reference has no views).
 #[test]
 fn describe_cli_yaw_views() {
-    let (ckpt, opts, path) = three_models()[0].clone();
+    let (ckpt, opts, path) = three_models()[0];
     let bytes = blob(ckpt, &opts);
     let model = Model::from_bytes(bytes.bytes()).unwrap();
     let dir = std::env::temp_dir().join(format!("bpt-views-cli-{}", std::process::id()));
