@@ -24,7 +24,9 @@ mod places;
 
 /// Models an image can embed (`gen::NAME` in the image).
 /// (`trained` is the shipped `models/default.bpt`, copied by run.sh.)
-const MODELS: &[&str] = &["small", "default", "trained"];
+/// (`small_views` is `small` described over yaw views: `bpt-convert describe
+/// --yaw-views`, whose JSON lines name the views.)
+const MODELS: &[&str] = &["small", "default", "trained", "small_views"];
 
 /// Bytes painted past each model's largest arena, checked untouched after a run.
 const ARENA_GUARD: usize = 4096;
@@ -48,6 +50,7 @@ const IMAGES: &[&str] = &[
     "selftest-m0",
     "submap-m4",
     "placedb-m4",
+    "views-m4",
 ];
 
 /// Model whose descriptors the `placedb-m4` image's place database holds
@@ -132,9 +135,33 @@ fn gen_model(model: &str, gen_dir: &Path, out: &Path) -> String {
     let mut statics = String::new();
     let mut max_arena = 0usize;
     let mut count = 0usize;
+    // Yaw views (degrees) as `describe --yaw-views` printed them: the same
+    // on every line; none for the contract's descriptor.
+    let mut views_deg: Option<Vec<f32>> = None;
     for (i, line) in jsonl.lines().filter(|l| !l.trim().is_empty()).enumerate() {
         let v: serde_json::Value = serde_json::from_str(line)
             .unwrap_or_else(|e| panic!("{}:{}: {e}", jsonl_path.display(), i + 1));
+        let deg: Vec<f32> = v["yaw_views_deg"]
+            .as_array()
+            .map(|a| a.iter().map(|x| x.as_f64().expect("yaw") as f32).collect())
+            .unwrap_or_default();
+        match &views_deg {
+            None => views_deg = Some(deg),
+            Some(d) => assert_eq!(
+                d,
+                &deg,
+                "{}:{}: other yaw views",
+                jsonl_path.display(),
+                i + 1
+            ),
+        }
+        // The radians the CLI computes (f32::to_radians).
+        let yaws: Vec<f32> = views_deg
+            .as_ref()
+            .unwrap()
+            .iter()
+            .map(|d| d.to_radians())
+            .collect();
         let cloud = PathBuf::from(v["cloud"].as_str().expect("cloud path"));
         println!("cargo:rerun-if-changed={}", cloud.display());
         let desc: Vec<f32> = v["descriptor"]
@@ -146,7 +173,11 @@ fn gen_model(model: &str, gen_dir: &Path, out: &Path) -> String {
         assert_eq!(desc.len(), d_out, "{}: descriptor length", cloud.display());
         let points = read_npy_xyz(&cloud);
         let n = points.len() / 3;
-        let arena = model_rt.arena_bytes(n);
+        let arena = if yaws.is_empty() {
+            model_rt.arena_bytes(n)
+        } else {
+            model_rt.arena_bytes_views(n)
+        };
         max_arena = max_arena.max(arena);
         let raw: Vec<u8> = points.iter().flat_map(|v| v.to_le_bytes()).collect();
         let raw_name = format!("{model}_{i}.xyz");
@@ -171,6 +202,11 @@ fn gen_model(model: &str, gen_dir: &Path, out: &Path) -> String {
         count += 1;
     }
     assert!(count > 0, "{}: no clouds", jsonl_path.display());
+    let yaws: Vec<String> = views_deg
+        .unwrap_or_default()
+        .iter()
+        .map(|d| format!("f32::from_bits({:#010x})", d.to_radians().to_bits()))
+        .collect();
     let cap = (max_arena + ARENA_GUARD).next_multiple_of(16);
     format!(
         "/// Model `{model}` ({} blob bytes, d_out {d_out}).\npub mod {model} {{\n    \
@@ -178,11 +214,15 @@ fn gen_model(model: &str, gen_dir: &Path, out: &Path) -> String {
          /// The blob, as converted on the host.\n    \
          pub static BLOB: &Aligned<[u8]> = &Aligned(*include_bytes!(concat!(env!(\"OUT_DIR\"), \"/{model}.bpt\")));\n    \
          /// Descriptor length.\n    pub const D_OUT: usize = {d_out};\n    \
+         /// Yaw views in radians the host described with (empty: one view).\n    \
+         pub static YAWS: [f32; {n_yaws}] = [{yaws}];\n    \
          /// Largest `arena_bytes` over the clouds (host build of bpt-rt).\n    pub const ARENA_BYTES: usize = {max_arena};\n    \
          /// Static arena: the largest arena plus a painted guard.\n    \
          pub static ARENA: ArenaCell<{cap}> = ArenaCell::new();\n{statics}    \
          /// The clouds with their host descriptors.\n    pub static CLOUDS: [Cloud<'static>; {count}] = [\n{clouds}    ];\n}}\n",
-        blob.len()
+        blob.len(),
+        n_yaws = yaws.len(),
+        yaws = yaws.join(", "),
     )
 }
 

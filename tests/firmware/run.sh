@@ -56,6 +56,7 @@ IMAGES=(
   "selftest-m0 thumbv6m-none-eabi     mps2-an385  cortex-m3  600"
   "submap-m4   thumbv7em-none-eabihf  mps2-an386  cortex-m4  600"
   "placedb-m4  thumbv7em-none-eabihf  mps2-an386  cortex-m4  300"
+  "views-m4    thumbv7em-none-eabihf  mps2-an386  cortex-m4  120"
 )
 # fault-m4 must fail: it checks that a HardFault is reported and exits 1.
 EXPECT_FAIL=" fault-m4 "
@@ -92,6 +93,13 @@ mkdir -p "$GEN"
   die "converting default"
 "$CONVERT" describe "$GEN/small.bpt" --json "$CLOUDS"/small_*_256.npy "$CLOUDS/small_exact_64.npy" \
   >"$GEN/small.jsonl.tmp" && mv "$GEN/small.jsonl.tmp" "$GEN/small.jsonl" || die "describing small"
+# views-m4: the same blob and clouds, each described over these yaw views
+# (describe_views, outside the model contract; build.rs reads the views back
+# from the JSON lines).
+cp "$GEN/small.bpt" "$GEN/small_views.bpt" || die "copying small.bpt"
+"$CONVERT" describe "$GEN/small_views.bpt" --json --yaw-views 0,10,-10 "$CLOUDS"/small_*_256.npy \
+  "$CLOUDS/small_exact_64.npy" >"$GEN/small_views.jsonl.tmp" &&
+  mv "$GEN/small_views.jsonl.tmp" "$GEN/small_views.jsonl" || die "describing small over views"
 "$CONVERT" describe "$GEN/default.bpt" --json "$CLOUDS/uniform_4096.npy" "$CLOUDS/scene_4096.npy" \
   >"$GEN/default.jsonl.tmp" && mv "$GEN/default.jsonl.tmp" "$GEN/default.jsonl" || die "describing default"
 # The host submap of the raw scan, its statistics and its descriptor; the argv

@@ -106,6 +106,10 @@ pub struct Image<'a> {
     pub arena: Option<&'static mut [u8]>,
     /// Descriptor buffer (`d_out` floats).
     pub out: &'a mut [f32],
+    /// Yaw views in radians. Empty: [`Model::describe`] (probed per stage).
+    /// Otherwise [`Model::describe_views`] in `Model::arena_bytes_views(n)`
+    /// (outside the model contract; no stage marks).
+    pub yaws: &'a [f32],
 }
 
 /// Prints a failure and exits 1.
@@ -224,6 +228,13 @@ fn run_impl(
         cfg.c_fuse,
         cfg.d_out
     );
+    if !image.yaws.is_empty() {
+        hprintln!(
+            "views: {} (yaw radians {:?}; describe_views)",
+            image.yaws.len(),
+            image.yaws
+        );
+    }
     if image.out.len() != model.d_out() {
         fail!(
             "descriptor buffer {} != d_out {}",
@@ -263,7 +274,11 @@ fn run_impl(
             );
         }
         // The target's own count must agree with the host build's.
-        let need = model.arena_bytes(points.len());
+        let need = if image.yaws.is_empty() {
+            model.arena_bytes(points.len())
+        } else {
+            model.arena_bytes_views(points.len())
+        };
         if need != cloud.arena_bytes {
             fail!(
                 "{}: arena_bytes {need} on target, {} on host",
@@ -286,17 +301,21 @@ fn run_impl(
         let sp0 = hw::sp();
         let mut marks = [0u64; 5];
         let t0 = clock.instructions();
-        let result = model.describe_probed(points, &mut arena[..need], image.out, &mut |s| {
-            let i = match s {
-                Stage::Start => 0,
-                Stage::Stage1 => 1,
-                Stage::Stage2 => 2,
-                Stage::Transformer => 3,
-                Stage::Fuse => 4,
-                _ => return,
-            };
-            marks[i] = clock.instructions();
-        });
+        let result = if image.yaws.is_empty() {
+            model.describe_probed(points, &mut arena[..need], image.out, &mut |s| {
+                let i = match s {
+                    Stage::Start => 0,
+                    Stage::Stage1 => 1,
+                    Stage::Stage2 => 2,
+                    Stage::Transformer => 3,
+                    Stage::Fuse => 4,
+                    _ => return,
+                };
+                marks[i] = clock.instructions();
+            })
+        } else {
+            model.describe_views(points, image.yaws, &mut arena[..need], image.out)
+        };
         let t1 = clock.instructions();
         let lw = hw::stack_low_water();
         low_water = low_water.min(lw);
@@ -333,21 +352,37 @@ fn run_impl(
         };
         let pass = err.is_finite() && err <= MAX_REL_ERR;
         ok &= pass;
-        hprintln!(
-            "cloud: {} points {} instructions {} (stage1 {} stage2 {} transformer {} fuse {}) arena {} touched {} rel_err {:.3e} bits_differ {} {}",
-            cloud.name,
-            points.len(),
-            instr,
-            marks[1].saturating_sub(marks[0]),
-            marks[2].saturating_sub(marks[1]),
-            marks[3].saturating_sub(marks[2]),
-            marks[4].saturating_sub(marks[3]),
-            need,
-            touched,
-            err,
-            differ,
-            if pass { "ok" } else { "MISMATCH" }
-        );
+        let verdict = if pass { "ok" } else { "MISMATCH" };
+        if image.yaws.is_empty() {
+            hprintln!(
+                "cloud: {} points {} instructions {} (stage1 {} stage2 {} transformer {} fuse {}) arena {} touched {} rel_err {:.3e} bits_differ {} {}",
+                cloud.name,
+                points.len(),
+                instr,
+                marks[1].saturating_sub(marks[0]),
+                marks[2].saturating_sub(marks[1]),
+                marks[3].saturating_sub(marks[2]),
+                marks[4].saturating_sub(marks[3]),
+                need,
+                touched,
+                err,
+                differ,
+                verdict
+            );
+        } else {
+            hprintln!(
+                "cloud: {} points {} instructions {} ({} views) arena {} touched {} rel_err {:.3e} bits_differ {} {}",
+                cloud.name,
+                points.len(),
+                instr,
+                image.yaws.len(),
+                need,
+                touched,
+                err,
+                differ,
+                verdict
+            );
+        }
         max_instr = max_instr.max(instr);
         max_err = if err.is_nan() {
             f64::NAN

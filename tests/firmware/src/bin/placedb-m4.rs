@@ -25,6 +25,7 @@ fn main() -> ! {
         clouds: &model::CLOUDS,
         arena: model::ARENA.take(),
         out: &mut out,
+        yaws: &model::YAWS,
     };
     bpt_firmware::run_placedb(
         image,

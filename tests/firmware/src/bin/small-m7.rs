@@ -16,5 +16,6 @@ fn main() -> ! {
         clouds: &model::CLOUDS,
         arena: model::ARENA.take(),
         out: &mut out,
+        yaws: &model::YAWS,
     })
 }

@@ -23,6 +23,7 @@ fn main() -> ! {
         clouds: &[],
         arena: model::ARENA.take(),
         out: &mut out,
+        yaws: &model::YAWS,
     };
     bpt_firmware::run_submap(
         image,
