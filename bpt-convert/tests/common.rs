@@ -114,6 +114,17 @@ pub fn describe(model: &bpt_rt::Model<'_>, points: &[[f32; 3]]) -> Vec<f32> {
     out
 }
 
+/// The `"descriptor"` of one `describe --json` line, as f32 (exact: the
+/// CLI prints each f32's shortest round-trip form).
+pub fn json_descriptor(v: &serde_json::Value) -> Vec<f32> {
+    v["descriptor"]
+        .as_array()
+        .expect("descriptor array")
+        .iter()
+        .map(|x| x.as_f64().expect("descriptor value") as f32)
+        .collect()
+}
+
 /// Golden descriptors `(cloud path, descriptor)` of a `.jsonl` fixture.
 pub fn golden(name: &str) -> Vec<(String, Vec<f32>)> {
     let text = std::fs::read_to_string(root().join("tests/fixtures/golden").join(name))
@@ -122,13 +133,10 @@ pub fn golden(name: &str) -> Vec<(String, Vec<f32>)> {
         .filter(|l| !l.trim().is_empty())
         .map(|l| {
             let v: serde_json::Value = serde_json::from_str(l).expect("json");
-            let d = v["descriptor"]
-                .as_array()
-                .expect("descriptor")
-                .iter()
-                .map(|x| x.as_f64().unwrap() as f32)
-                .collect();
-            (v["cloud"].as_str().unwrap().to_string(), d)
+            (
+                v["cloud"].as_str().unwrap().to_string(),
+                json_descriptor(&v),
+            )
         })
         .collect()
 }

@@ -1122,12 +1122,7 @@ fn assert_intact_describes(dir: &Dir, model: &[u8]) {
     );
     assert_eq!(o.code, Some(0), "intact input: {}", o.stderr);
     let v: serde_json::Value = serde_json::from_str(o.stdout.trim()).expect("one JSON line");
-    let got: Vec<f32> = v["descriptor"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap() as f32)
-        .collect();
+    let got = json_descriptor(&v);
     let a = AlignedBytes::new(model);
     let lib = describe(
         &bpt_rt::Model::from_bytes(a.bytes()).unwrap(),

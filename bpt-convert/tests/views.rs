@@ -177,12 +177,7 @@ fn describe_cli_yaw_views() {
     ]));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["yaw_views_deg"], serde_json::json!([0.0, 10.0, -10.0]));
-    let got: Vec<f32> = v["descriptor"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap() as f32)
-        .collect();
+    let got = json_descriptor(&v);
     let yaws = [0f32, 10f32.to_radians(), -10f32.to_radians()];
     assert_eq!(bits(&got), bits(&naive(&model, &cloud(path), &yaws)));
     let e = run_err(bin().args([
