@@ -112,6 +112,29 @@ pub struct Image<'a> {
     pub yaws: &'a [f32],
 }
 
+/// The entry point of an image that describes one model's clouds ([`run`]):
+/// `model_image!("small-m4", small);` in `src/bin/small-m4.rs` runs
+/// `gen::small`'s blob on its clouds, over `gen::small::YAWS` (empty: one
+/// view).
+#[macro_export]
+macro_rules! model_image {
+    ($name:literal, $model:ident) => {
+        #[cortex_m_rt::entry]
+        fn main() -> ! {
+            use $crate::gen::$model as model;
+            let mut out = [0f32; model::D_OUT];
+            $crate::run($crate::Image {
+                name: $name,
+                blob: model::BLOB,
+                clouds: &model::CLOUDS,
+                arena: model::ARENA.take(),
+                out: &mut out,
+                yaws: &model::YAWS,
+            })
+        }
+    };
+}
+
 /// Prints a failure and exits 1.
 macro_rules! fail {
     ($($t:tt)*) => {{
