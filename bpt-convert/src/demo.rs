@@ -645,6 +645,12 @@ pub fn run(args: &DemoArgs) -> Result<()> {
          within {} m",
         rep.placedb_type, args.exclude, args.gt_radius
     );
+    if let Some(v) = &args.yaw_views {
+        outln!(
+            "each descriptor is the mean over the yaw views {v:?} degrees (describe_views, \
+             outside the model contract; the ratio was calibrated for one view)"
+        );
+    }
     outln!();
     outln!("  frame  matched   L2 dist  ratio  gt dist   verdict");
     for cl in &rep.closures {

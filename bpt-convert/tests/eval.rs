@@ -644,6 +644,8 @@ fn demo_on_a_tiny_sequence() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["yaw_views_deg"], serde_json::json!([0.0, 10.0, -10.0]));
     assert_eq!(v["arena_bytes"], model.arena_bytes_views(256));
+    let out = run_ok(bin().args(["demo", "--yaw-views", "0,10"]).args(demo_args));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("yaw views [0.0, 10.0] degrees"));
     // A missing model is a clear error.
     let e = run_err(bin().args([
         "demo",
