@@ -29,6 +29,19 @@ impl<'a> Carver<'a> {
         }
     }
 
+    /// A carver over `arena` from its first 16-byte aligned byte: a
+    /// caller's arena need not be aligned, since the byte counts the runtime
+    /// reports include [`ALIGN`] of slack. `needed` is that count, for the
+    /// error if nothing is left.
+    pub fn aligned(arena: &'a mut [u8], needed: usize) -> Result<Self, Error> {
+        let got = arena.len();
+        let skip = arena.as_ptr().align_offset(ALIGN).min(ALIGN);
+        arena
+            .get_mut(skip..)
+            .map(Carver::new)
+            .ok_or(Error::ArenaTooSmall { needed, got })
+    }
+
     /// A carver that only counts (every buffer it returns is empty).
     pub fn counting() -> Self {
         Carver {

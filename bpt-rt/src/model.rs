@@ -157,11 +157,7 @@ impl<'a> Model<'a> {
             });
         }
         let fast = arena.len() >= self.arena_bytes_fast(n);
-        let skip = arena.as_ptr().align_offset(ALIGN).min(ALIGN);
-        let arena = arena
-            .get_mut(skip..)
-            .ok_or(Error::ArenaTooSmall { needed, got: 0 })?;
-        let mut c = Carver::new(arena);
+        let mut c = Carver::aligned(arena, needed)?;
         probe(Stage::Start);
         self.pipeline(&mut c, points, n, out, fast, None, probe)?;
         if out.iter().any(|v| !v.is_finite()) {

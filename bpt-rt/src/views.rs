@@ -63,7 +63,9 @@ impl<'a> Model<'a> {
     /// (at least [`Model::arena_bytes_views`] of `points.len()`). Outside
     /// the model contract (see the module docs). Never allocates, never
     /// panics: no views, more than [`MAX_VIEWS`] or a non-finite angle is
-    /// [`Error::BadViews`]; the cloud's errors are [`Model::describe`]'s.
+    /// [`Error::BadViews`]; the cloud's errors are [`Model::describe`]'s, of
+    /// the turned copy (a point within [`crate::MAX_COORD`] whose turned x or
+    /// y exceeds it, up to `sqrt 2` times larger, is [`Error::BadPoint`]).
     pub fn describe_views(
         &self,
         points: &[[f32; 3]],
@@ -98,14 +100,9 @@ impl<'a> Model<'a> {
                 got: arena.len(),
             });
         }
-        let skip = arena.as_ptr().align_offset(ALIGN).min(ALIGN);
-        let got = arena.len();
-        let arena = arena
-            .get_mut(skip..)
-            .ok_or(Error::ArenaTooSmall { needed, got })?;
-        let mut c = Carver::new(arena);
-        let (copy, sum) = carve_views(&mut c, n, d_out)?;
-        let rest = c.into_rest();
+        let mut carver = Carver::aligned(arena, needed)?;
+        let (copy, sum) = carve_views(&mut carver, n, d_out)?;
+        let rest = carver.into_rest();
         for (v, &yaw) in yaws.iter().enumerate() {
             let (s, c) = (libm::sinf(yaw), libm::cosf(yaw));
             if s == 0.0 && c == 1.0 {
