@@ -39,6 +39,7 @@
 //! (`points_per_submap` = `P`).
 
 use crate::cloud::{self, CloudFormat};
+use crate::views::Views;
 use anyhow::{anyhow, bail, Context, Result};
 use bpt_rt::placedb::{Match, PlaceDb};
 use bpt_rt::Model;
@@ -252,9 +253,9 @@ pub struct DemoConfig {
     pub threshold: Threshold,
     /// Ground-truth radius, metres.
     pub gt_radius: f64,
-    /// Yaw views in radians (`Model::describe_views`); `None`: one view,
-    /// `Model::describe`.
-    pub yaws: Option<Vec<f32>>,
+    /// One view (`Model::describe`, the default) or the mean over yaw
+    /// views (`Model::describe_views`).
+    pub views: Views,
 }
 
 /// Runs loop closure over `seq` (see the module documentation).
@@ -287,20 +288,15 @@ fn run_db<const D: usize, const W: usize>(
     let r2 = cfg.gt_radius * cfg.gt_radius;
     let near = |a: &Pose, b: &Pose| (a.x - b.x).powi(2) + (a.y - b.y).powi(2) <= r2;
     for (i, pts) in seq.submaps.iter().enumerate() {
-        let need = match cfg.yaws {
-            Some(_) => model.arena_bytes_views(pts.len()),
-            None => model.arena_bytes(pts.len()),
-        };
+        let need = cfg.views.arena_bytes(model, pts.len());
         max_arena = max_arena.max(need);
         if arena.len() < need {
             arena.resize(need, 0);
         }
         let t0 = Instant::now();
-        match &cfg.yaws {
-            Some(y) => model.describe_views(pts, y, &mut arena, &mut out),
-            None => model.describe(pts, &mut arena, &mut out),
-        }
-        .map_err(|e| anyhow!("frame {i}: {e}"))?;
+        cfg.views
+            .describe(model, pts, &mut arena, &mut out)
+            .map_err(|e| anyhow!("frame {i}: {e}"))?;
         t_desc += t0.elapsed();
         let mut desc = [0f32; D];
         desc[..out.len()].copy_from_slice(&out);
@@ -538,10 +534,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         exclude: args.exclude,
         threshold,
         gt_radius: args.gt_radius,
-        yaws: args
-            .yaw_views
-            .as_ref()
-            .map(|v| v.iter().map(|d| d.to_radians()).collect()),
+        views: Views::from_degrees(args.yaw_views.as_deref()),
     };
     let t_all = Instant::now();
     let rep = run_loop_closure(&model, &seq, &cfg)?;

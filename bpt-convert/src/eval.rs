@@ -33,6 +33,7 @@
 
 use crate::baseline::{self, ScanContext};
 use crate::cloud::{self, CloudFormat};
+use crate::views::Views;
 use anyhow::{anyhow, bail, Context, Result};
 use bpt_rt::Model;
 use clap::{Args, ValueEnum};
@@ -820,23 +821,19 @@ pub fn describe_dataset(
     threads: usize,
     progress: bool,
 ) -> Result<Described> {
-    describe_dataset_views(model, ds, baseline, threads, progress, None)
+    describe_dataset_views(model, ds, baseline, threads, progress, &Views::default())
 }
 
-/// [`describe_dataset`], each descriptor the mean over the yaw views `yaws`
-/// (radians; `Model::describe_views`) when given.
+/// [`describe_dataset`] over `views` (each descriptor the mean over yaw
+/// views, `Model::describe_views`, unless it is the default one view).
 pub fn describe_dataset_views(
     model: &Model<'_>,
     ds: &Dataset,
     baseline: BaselineKind,
     threads: usize,
     progress: bool,
-    yaws: Option<&[f32]>,
+    views: &Views,
 ) -> Result<Described> {
-    let arena_for = |n: usize| match yaws {
-        Some(_) => model.arena_bytes_views(n),
-        None => model.arena_bytes(n),
-    };
     let jobs: Vec<(usize, usize)> = ds
         .runs
         .iter()
@@ -866,17 +863,15 @@ pub fn describe_dataset_views(
             let sm = &ds.runs[r].database[i];
             let pts = cloud::read_cloud(&sm.path, CloudFormat::Auto)
                 .with_context(|| format!("reading {}", sm.path.display()))?;
-            let need = arena_for(pts.len());
+            let need = views.arena_bytes(model, pts.len());
             if arena.len() < need {
                 arena.resize(need, 0);
             }
             let mut desc = vec![0f32; model.d_out()];
             let t0 = Instant::now();
-            match yaws {
-                Some(y) => model.describe_views(&pts, y, &mut arena, &mut desc),
-                None => model.describe(&pts, &mut arena, &mut desc),
-            }
-            .map_err(|e| anyhow!("{}: {e}", sm.path.display()))?;
+            views
+                .describe(model, &pts, &mut arena, &mut desc)
+                .map_err(|e| anyhow!("{}: {e}", sm.path.display()))?;
             let tb = t0.elapsed();
             let t1 = Instant::now();
             let base = match baseline {
@@ -955,7 +950,7 @@ pub fn describe_dataset_views(
         wall,
         count: jobs.len(),
         points,
-        arena_bytes: arena_for(points.max(1)),
+        arena_bytes: views.arena_bytes(model, points.max(1)),
     })
 }
 
@@ -1162,11 +1157,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         );
     }
     let threads = worker_count(args.threads);
-    let yaws: Option<Vec<f32>> = args
-        .yaw_views
-        .as_ref()
-        .map(|v| v.iter().map(|d| d.to_radians()).collect());
-    let d = describe_dataset_views(&model, &ds, args.baseline, threads, true, yaws.as_deref())?;
+    let views = Views::from_degrees(args.yaw_views.as_deref());
+    let d = describe_dataset_views(&model, &ds, args.baseline, threads, true, &views)?;
     let t_rank = Instant::now();
     let bpt = evaluate_vectors(&ds, &d.bpt, args.positive_radius, threads);
     let rank_bpt = t_rank.elapsed();

@@ -38,3 +38,4 @@ pub mod eval;
 pub mod reference;
 pub mod report;
 pub mod submap_cmd;
+pub mod views;

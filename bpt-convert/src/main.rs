@@ -347,7 +347,7 @@ fn cmd_describe(
     if use_reference && yaw_views_deg.is_some() {
         bail!("--yaw-views runs on the runtime only, not with --reference");
     }
-    let yaws: Option<Vec<f32>> = yaw_views_deg.map(|v| v.iter().map(|d| d.to_radians()).collect());
+    let views = bpt_convert::views::Views::from_degrees(yaw_views_deg);
     let bytes = load_model(model_path)?;
     let model = Model::from_bytes(bytes.bytes()).map_err(|e| anyhow::anyhow!("{e}"))?;
     let mut arena = Vec::new();
@@ -375,19 +375,18 @@ fn cmd_describe(
         } else {
             // The fast plan (same result) while its tables stay modest.
             let n = points.len();
-            let (fast, compact) = match yaws {
-                Some(_) => (model.arena_bytes_views_fast(n), model.arena_bytes_views(n)),
-                None => (model.arena_bytes_fast(n), model.arena_bytes(n)),
+            let fast = views.arena_bytes_fast(&model, n);
+            let need = if fast <= 256 << 20 {
+                fast
+            } else {
+                views.arena_bytes(&model, n)
             };
-            let need = if fast <= 256 << 20 { fast } else { compact };
             if arena.len() < need {
                 arena.resize(need, 0);
             }
-            match &yaws {
-                Some(y) => model.describe_views(&points, y, &mut arena, &mut desc),
-                None => model.describe(&points, &mut arena, &mut desc),
-            }
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            views
+                .describe(&model, &points, &mut arena, &mut desc)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         }
         if json {
             let mut line =

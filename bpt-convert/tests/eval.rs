@@ -6,6 +6,7 @@ use bpt_convert::baseline::{m2dp, ScanContext};
 use bpt_convert::blobfile::AlignedBytes;
 use bpt_convert::demo::{self, DemoConfig, Threshold};
 use bpt_convert::eval::{self, DbMode, LayoutOptions, RunPositions, TestRule};
+use bpt_convert::views::Views;
 use bpt_core::Precision;
 use common::{bin, root, run_err, run_ok, small_opts};
 use std::path::{Path, PathBuf};
@@ -502,7 +503,7 @@ fn demo_on_a_tiny_sequence() {
         exclude: 4,
         threshold: Threshold::Ratio(0.5),
         gt_radius: 10.0,
-        yaws: None,
+        views: Views::default(),
     };
     let rep = demo::run_loop_closure(&model, &seq, &cfg).unwrap();
     // Frames 16..26 revisit places 0..10; nothing else is
@@ -548,7 +549,7 @@ fn demo_on_a_tiny_sequence() {
         &model,
         &seq,
         &DemoConfig {
-            yaws: Some(vec![0.0]),
+            views: Views::radians(&[0.0]),
             ..cfg.clone()
         },
     )
@@ -562,7 +563,7 @@ fn demo_on_a_tiny_sequence() {
         &model,
         &seq,
         &DemoConfig {
-            yaws: Some(yaws.to_vec()),
+            views: Views::radians(&yaws),
             ..cfg.clone()
         },
     )
