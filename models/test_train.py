@@ -12,7 +12,10 @@ second one evaluated exactly the second town's test submaps (its log's test
 count equals ``PNVDataset(town2).entries('test')``), so a validation town,
 not the training data's test split, decides ``best.pt``. Then a run with
 ``--init-from models/default.safetensors`` and no step must write the shipped
-model's tensors unchanged into ``best.pt``. Also ``train.feature_distill``
+model's tensors unchanged into ``best.pt``. And a run cut short and resumed
+(``--max-steps 2``, then ``--resume last.pt``) must end with exactly the
+weights of the same run left alone (the sampler's state and the
+hard-negative mining cache travel in ``last.pt``). Also ``train.feature_distill``
 (``--feat-distill-weight``) on hand-made tokens.
 
 Without torch the test is skipped (exit 0 with a message), like test_parity.py.
@@ -72,7 +75,31 @@ def run_smoke():
         got, want = torch.load(os.path.join(out, "best.pt"))["model"], load_file(st)
         bad = [k for k in want if not torch.equal(got[k].float(), want[k].float())]
         assert not bad, f"--init-from {st}: {len(bad)} tensors differ, e.g. {bad[0]}"
+        check_resume(towns[0], tmp)
         return n_test
+
+
+def check_resume(town, tmp):
+    """4 steps in one go against 2 steps, then --resume for the other 2: the
+    final weights must be equal bit for bit. An evaluation at step 2 fills the
+    mining cache the last 2 steps draw hard negatives from."""
+    import torch
+    base = [sys.executable, os.path.join(HERE, "train.py"), "--data", town, "--binary",
+            "--s1-points", "64", "--s2-points", "32", "--batch-mode", "tuple",
+            "--epochs", "4", "--steps-per-epoch", "1", "--eval-every", "2", "--threads", "1"]
+    whole, cut = os.path.join(tmp, "whole"), os.path.join(tmp, "cut")
+    subprocess.run(base + ["--out", whole], check=True, capture_output=True)
+    subprocess.run(base + ["--out", cut, "--max-steps", "2"], check=True, capture_output=True)
+    first = torch.load(os.path.join(cut, "last.pt"))
+    assert first["step"] == 2 and first["mining_cache"] is not None, "last.pt at step 2"
+    subprocess.run(base + ["--out", cut, "--resume", os.path.join(cut, "last.pt")],
+                   check=True, capture_output=True)
+    a, b = (torch.load(os.path.join(d, "last.pt")) for d in (whole, cut))
+    assert a["step"] == b["step"] == 4, (a["step"], b["step"])
+    bad = [k for k in a["model"] if not torch.equal(a["model"][k], b["model"][k])]
+    assert not bad, f"resumed run differs from the whole run in {len(bad)} tensors, e.g. {bad[0]}"
+    moved = [k for k in a["model"] if not torch.equal(a["model"][k], first["model"][k])]
+    assert moved, "steps 3-4 changed no weight: the comparison would prove nothing"
 
 
 def check_feature_distill():

@@ -384,6 +384,10 @@ def main(argv=None):
     ap.add_argument("--act-shift-lr", type=float, default=0.0,
                     help="the shifts' lr (following the schedule's shape; 0 = --lr)")
     ap.add_argument("--resume", default=None, help="last.pt to continue from")
+    ap.add_argument("--save-every", type=int, default=0,
+                    help="also write last.pt (with the sampler's state) every N steps between "
+                         "evaluations, so a run cut short resumes close to where it stopped "
+                         "(0 = only at evaluations); changes nothing in the training")
     ap.add_argument("--schedule-start", default=None,
                     help="UTC HH:MM the run first started (with --resume: the lr schedule continues)")
     a = ap.parse_args(argv)
@@ -504,7 +508,9 @@ def main(argv=None):
     total = int(math.ceil(a.epochs * spe))
     step0, best, hist = 0, None, []
     if a.resume:
-        ck = torch.load(a.resume)
+        # weights_only=False: a last.pt is this script's own output, and those of
+        # 2026-12-21 04:49-05:xx UTC hold numpy values
+        ck = torch.load(a.resume, weights_only=False)
         if has_v_scale(ck["model"]) != bool(vs_par):
             raise SystemExit(f"--resume {a.resume}: --v-scale-lr must match the run it continues")
         if act_shift_of(ck["model"]) != a.act_shift:
@@ -515,6 +521,13 @@ def main(argv=None):
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         step0, best, hist = ck["step"], ck.get("best"), ck.get("hist", [])
+        if "sampler" in ck:  # saved by a later last.pt: the data order goes on where it was
+            st = ck["sampler"]["np"]
+            rng.bit_generator.state = json.loads(st) if isinstance(st, str) else st
+            torch.set_rng_state(ck["sampler"]["torch"])
+        else:  # an older last.pt: a stream of its own, not a replay of steps 1, 2, ...
+            rng = np.random.default_rng([a.seed, step0])
+            torch.manual_seed(a.seed * 1_000_003 + step0)
     deadline = None
     if a.deadline:
         hh, mm = map(int, a.deadline.split(":"))
@@ -540,6 +553,20 @@ def main(argv=None):
         f = min(f, 1.0)
         return a.lr_end + 0.5 * (a.lr - a.lr_end) * (1 + math.cos(math.pi * f))
 
+    def save_last(step, mining):
+        """last.pt: everything --resume needs (with the hard-negative mining
+        cache in use), written via a temporary file so a run killed mid-write
+        keeps the previous one."""
+        last = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
+                "best": best, "hist": hist, "cfg": cfg.to_dict(), "binary": binary,
+                "attn_variant": a.attn_variant, "order": [int(i) for i in order],
+                "sampler": {"np": json.dumps(rng.bit_generator.state), "torch": torch.get_rng_state()},
+                "mining_cache": None if mining is None else torch.from_numpy(mining)}
+        tmp = os.path.join(a.out, "last.pt.tmp")
+        torch.save(last, tmp)
+        os.replace(tmp, os.path.join(a.out, "last.pt"))
+        return last
+
     def do_eval(step, cache_train):
         t0 = time.time()
         if a.flip_equivariant:
@@ -558,10 +585,7 @@ def main(argv=None):
                         "attn_variant": a.attn_variant,
                         "step": step, "recall": r}, os.path.join(a.out, "best.pt"))
         log(fh, f"eval {json.dumps(rec)} best {json.dumps(best)}")
-        last = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
-                "best": best, "hist": hist, "cfg": cfg.to_dict(), "binary": binary,
-                "attn_variant": a.attn_variant}
-        torch.save(last, os.path.join(a.out, "last.pt"))
+        last = save_last(step, cache)
         if a.snapshots:
             os.makedirs(os.path.join(a.out, "snap"), exist_ok=True)
             torch.save(last, os.path.join(a.out, "snap", f"step_{step}.pt"))
@@ -575,7 +599,18 @@ def main(argv=None):
     run_loss, run_n, run_active, t_win = 0.0, 0, 0, time.time()
     run_kd = run_fkd = 0.0
     step = step0
-    order = []
+    order = [int(i) for i in ck["order"]] if a.resume and "order" in ck else []
+    if a.resume and a.hard_frac > 0 and step0 > 0:
+        # the hard negatives are mined from the training descriptors of the last
+        # evaluation; a resumed run needs them too, or it trains on random
+        # negatives until its next evaluation
+        cache = ck.get("mining_cache")
+        if isinstance(cache, torch.Tensor):
+            cache = cache.numpy()
+        if cache is None:
+            t0 = time.time()
+            cache = describe_all(model, data, list(range(data.n_train)))
+            log(fh, f"resumed at step {step0}: mining cache recomputed in {time.time() - t0:.0f} s")
     while step < total:
         if deadline is not None and dt.datetime.utcnow() >= deadline:
             log(fh, "deadline reached")
@@ -629,6 +664,8 @@ def main(argv=None):
             run_kd = run_fkd = 0.0
         if step % a.eval_every == 0:
             cache = do_eval(step, a.hard_frac > 0)
+        elif a.save_every and step % a.save_every == 0:
+            save_last(step, cache)
     if not hist or hist[-1]["step"] != step:
         do_eval(step, False)
     log(fh, f"done: {step} steps in {time.time() - t_start:.0f} s; best {json.dumps(best)}")
