@@ -20,6 +20,10 @@ run j twice:
 It prints precision and recall for a range of ratios and the largest ratio
 whose precision is at least --precision (default 0.90). Descriptors are the
 PyTorch eval-mode outputs, which equal the runtime's to ~1e-6 (test_parity.py).
+
+With --yaw-views 0,10,-10 the descriptor is the mean over the cloud turned
+about z by each angle, as `bpt-convert demo --yaw-views` computes it (outside
+MODEL.md), so the ratio for a demo with views is chosen the same way.
 """
 
 from __future__ import annotations
@@ -37,9 +41,19 @@ sys.path.insert(0, HERE)
 
 from bpt_torch import geometry, load_exported  # noqa: E402
 from pnv_dataset import PNVDataset  # noqa: E402
+from attn_probe import yaw_rotate  # noqa: E402
 
 
-def descriptors(weights, data, threads):
+def describe(model, x, views):
+    """Descriptors of the clouds ``x``, or their mean over the yaw ``views``
+    (degrees) when there are any."""
+    if not views:
+        return model(x, geometry(x, model.cfg))
+    return torch.stack([model(xv, geometry(xv, model.cfg))
+                        for xv in (yaw_rotate(x, v) for v in views)]).mean(0)
+
+
+def descriptors(weights, data, threads, views=None):
     torch.set_num_threads(threads)
     model = load_exported(weights)
     binary = model.binary
@@ -49,7 +63,7 @@ def descriptors(weights, data, threads):
     with torch.no_grad():
         for s in range(0, len(ents), 32):
             x = torch.from_numpy(np.stack([ds.load_submap(e.path) for e in ents[s:s + 32]]))
-            out.append(model(x, geometry(x, model.cfg)).numpy())
+            out.append(describe(model, x, views).numpy())
     return ents, np.concatenate(out), binary
 
 
@@ -85,9 +99,13 @@ def main(argv=None):
     ap.add_argument("--novel-radius", type=float, default=50.0)
     ap.add_argument("--precision", type=float, default=0.90)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--yaw-views", default=None,
+                    help="comma-separated yaw angles in degrees: the descriptor is the mean "
+                         "over them, as `bpt-convert demo --yaw-views` (default: one view)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
-    ents, d, binary = descriptors(a.weights, a.data, a.threads)
+    views = [float(v) for v in a.yaw_views.split(",")] if a.yaw_views else None
+    ents, d, binary = descriptors(a.weights, a.data, a.threads, views)
     t = replay(ents, d, a.gt_radius, a.novel_radius)
     ratio, correct, novel = t[:, 0], t[:, 1] > 0, t[:, 2] > 0
     n_rev = int((~novel).sum())
@@ -102,14 +120,15 @@ def main(argv=None):
                      "true": tp, "false": fp})
         if tp and prec >= a.precision:
             best = rows[-1]
-    res = {"weights": a.weights, "binary": binary, "trials_revisit": n_rev,
+    res = {"weights": a.weights, "binary": binary, "yaw_views_deg": views, "trials_revisit": n_rev,
            "trials_novel": int(novel.sum()), "target_precision": a.precision,
            "chosen": best, "sweep": rows}
     if a.json:
         print(json.dumps(res))
     else:
         print(f"{a.weights}: {n_rev} revisit and {int(novel.sum())} novel-place queries "
-              f"(training split, run pairs)")
+              f"(training split, run pairs)"
+              + (f"; mean over yaw views {a.yaw_views}" if views else ""))
         print(" ratio  precision  recall")
         for r in rows:
             print(f" {r['ratio']:.3f}  {100 * r['precision']:8.2f}  {100 * r['recall']:6.2f}")

@@ -508,9 +508,7 @@ def main(argv=None):
     total = int(math.ceil(a.epochs * spe))
     step0, best, hist = 0, None, []
     if a.resume:
-        # weights_only=False: a last.pt is this script's own output, and those of
-        # 2026-12-21 04:49-05:xx UTC hold numpy values
-        ck = torch.load(a.resume, weights_only=False)
+        ck = torch.load(a.resume)  # tensors, lists, ints and strings only (weights_only)
         if has_v_scale(ck["model"]) != bool(vs_par):
             raise SystemExit(f"--resume {a.resume}: --v-scale-lr must match the run it continues")
         if act_shift_of(ck["model"]) != a.act_shift:
