@@ -641,7 +641,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     if let Some(v) = &args.yaw_views {
         outln!(
             "each descriptor is the mean over the yaw views {v:?} degrees (describe_views, \
-             outside the model contract; the ratio was calibrated for one view)"
+             outside the model contract; the default --ratio was calibrated for one view, \
+             models/calibrate_demo.py --yaw-views calibrates one for views)"
         );
     }
     outln!();
