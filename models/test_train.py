@@ -13,7 +13,7 @@ count equals ``PNVDataset(town2).entries('test')``), so a validation town,
 not the training data's test split, decides ``best.pt``. Then a run with
 ``--init-from models/default.safetensors`` and no step must write the shipped
 model's tensors unchanged into ``best.pt``. And a run cut short and resumed
-(``--max-steps 2``, then ``--resume last.pt``) must end with exactly the
+(``--max-steps 1`` or ``2``, then ``--resume last.pt``) must end with exactly the
 weights of the same run left alone (the sampler's state and the
 hard-negative mining cache travel in ``last.pt``). Also ``train.feature_distill``
 (``--feat-distill-weight``) on hand-made tokens.
@@ -80,26 +80,34 @@ def run_smoke():
 
 
 def check_resume(town, tmp):
-    """4 steps in one go against 2 steps, then --resume for the other 2: the
-    final weights must be equal bit for bit. An evaluation at step 2 fills the
-    mining cache the last 2 steps draw hard negatives from."""
+    """4 steps in one go against the same run cut after step 1 or 2 and then
+    resumed (--resume) for the rest: the final weights must be equal bit for
+    bit. The evaluation at step 2 fills the mining cache the later steps draw
+    hard negatives from; cut at step 1, there is none yet to carry."""
     import torch
     base = [sys.executable, os.path.join(HERE, "train.py"), "--data", town, "--binary",
             "--s1-points", "64", "--s2-points", "32", "--batch-mode", "tuple",
             "--epochs", "4", "--steps-per-epoch", "1", "--eval-every", "2", "--threads", "1"]
-    whole, cut = os.path.join(tmp, "whole"), os.path.join(tmp, "cut")
+    whole = os.path.join(tmp, "whole")
     subprocess.run(base + ["--out", whole], check=True, capture_output=True)
-    subprocess.run(base + ["--out", cut, "--max-steps", "2"], check=True, capture_output=True)
-    first = torch.load(os.path.join(cut, "last.pt"))
-    assert first["step"] == 2 and first["mining_cache"] is not None, "last.pt at step 2"
-    subprocess.run(base + ["--out", cut, "--resume", os.path.join(cut, "last.pt")],
-                   check=True, capture_output=True)
-    a, b = (torch.load(os.path.join(d, "last.pt")) for d in (whole, cut))
-    assert a["step"] == b["step"] == 4, (a["step"], b["step"])
-    bad = [k for k in a["model"] if not torch.equal(a["model"][k], b["model"][k])]
-    assert not bad, f"resumed run differs from the whole run in {len(bad)} tensors, e.g. {bad[0]}"
-    moved = [k for k in a["model"] if not torch.equal(a["model"][k], first["model"][k])]
-    assert moved, "steps 3-4 changed no weight: the comparison would prove nothing"
+    a = torch.load(os.path.join(whole, "last.pt"))
+    assert a["step"] == 4, a["step"]
+    for at in (1, 2):
+        cut = os.path.join(tmp, f"cut{at}")
+        subprocess.run(base + ["--out", cut, "--max-steps", str(at)], check=True,
+                       capture_output=True)
+        first = torch.load(os.path.join(cut, "last.pt"))
+        assert first["step"] == at, f"last.pt at step {first['step']}, not {at}"
+        assert (first["mining_cache"] is not None) == (at == 2), f"mining cache at step {at}"
+        subprocess.run(base + ["--out", cut, "--resume", os.path.join(cut, "last.pt")],
+                       check=True, capture_output=True)
+        b = torch.load(os.path.join(cut, "last.pt"))
+        assert b["step"] == 4, b["step"]
+        bad = [k for k in a["model"] if not torch.equal(a["model"][k], b["model"][k])]
+        assert not bad, (f"cut at step {at} and resumed: differs from the whole run in "
+                         f"{len(bad)} tensors, e.g. {bad[0]}")
+        moved = [k for k in a["model"] if not torch.equal(a["model"][k], first["model"][k])]
+        assert moved, "the steps after the cut changed no weight: the check would prove nothing"
 
 
 def check_feature_distill():

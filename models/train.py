@@ -520,8 +520,7 @@ def main(argv=None):
         opt.load_state_dict(ck["opt"])
         step0, best, hist = ck["step"], ck.get("best"), ck.get("hist", [])
         if "sampler" in ck:  # saved by a later last.pt: the data order goes on where it was
-            st = ck["sampler"]["np"]
-            rng.bit_generator.state = json.loads(st) if isinstance(st, str) else st
+            rng.bit_generator.state = json.loads(ck["sampler"]["np"])
             torch.set_rng_state(ck["sampler"]["torch"])
         else:  # an older last.pt: a stream of its own, not a replay of steps 1, 2, ...
             rng = np.random.default_rng([a.seed, step0])
@@ -602,10 +601,9 @@ def main(argv=None):
         # the hard negatives are mined from the training descriptors of the last
         # evaluation; a resumed run needs them too, or it trains on random
         # negatives until its next evaluation
-        cache = ck.get("mining_cache")
-        if isinstance(cache, torch.Tensor):
-            cache = cache.numpy()
-        if cache is None:
+        if "mining_cache" in ck:  # None when no evaluation has filled it yet
+            cache = None if ck["mining_cache"] is None else ck["mining_cache"].numpy()
+        else:  # an older last.pt, saved only at evaluations, each of which fills it
             t0 = time.time()
             cache = describe_all(model, data, list(range(data.n_train)))
             log(fh, f"resumed at step {step0}: mining cache recomputed in {time.time() - t0:.0f} s")
