@@ -39,18 +39,9 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from bpt_torch import geometry, load_exported  # noqa: E402
+from bpt_torch import load_exported  # noqa: E402
 from pnv_dataset import PNVDataset  # noqa: E402
-from attn_probe import yaw_rotate  # noqa: E402
-
-
-def describe(model, x, views):
-    """Descriptors of the clouds ``x``, or their mean over the yaw ``views``
-    (degrees) when there are any."""
-    if not views:
-        return model(x, geometry(x, model.cfg))
-    return torch.stack([model(xv, geometry(xv, model.cfg))
-                        for xv in (yaw_rotate(x, v) for v in views)]).mean(0)
+from attn_probe import describe_views  # noqa: E402
 
 
 def descriptors(weights, data, threads, views=None):
@@ -63,7 +54,7 @@ def descriptors(weights, data, threads, views=None):
     with torch.no_grad():
         for s in range(0, len(ents), 32):
             x = torch.from_numpy(np.stack([ds.load_submap(e.path) for e in ents[s:s + 32]]))
-            out.append(describe(model, x, views).numpy())
+            out.append(describe_views(model, x, views).numpy())
     return ents, np.concatenate(out), binary
 
 
