@@ -603,6 +603,8 @@ def main(argv=None):
         # negatives until its next evaluation
         if "mining_cache" in ck:  # None when no evaluation has filled it yet
             cache = None if ck["mining_cache"] is None else ck["mining_cache"].numpy()
+            log(fh, f"resumed at step {step0}: mining cache "
+                    f"{'empty' if cache is None else 'from last.pt'}")
         else:  # an older last.pt, saved only at evaluations, each of which fills it
             t0 = time.time()
             cache = describe_all(model, data, list(range(data.n_train)))
