@@ -25,7 +25,7 @@
 //! uses only what the device has at query time: the nearest distance `d1`
 //! is accepted when `d1 <= ratio * median(d)`, `median(d)` the median
 //! distance from the query to every eligible stored descriptor (`--ratio`,
-//! default 0.5: the largest ratio whose precision is at least 90 % on the
+//! default 0.55: the largest ratio whose precision is at least 90 % on the
 //! benchmark's training split for the shipped model,
 //! `models/calibrate_demo.py`; models/MODEL_CARD.md). `--threshold T` sets
 //! an absolute L2 distance instead.
@@ -68,7 +68,7 @@ pub struct DemoArgs {
     pub exclude: usize,
     /// Relative threshold: accept the nearest match when its distance is at
     /// most RATIO x the median distance to the eligible stored descriptors.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.55)]
     pub ratio: f32,
     /// Absolute threshold on the L2 descriptor distance (overrides --ratio).
     #[arg(long)]

@@ -36,7 +36,7 @@ PLACEDB_FRAMES=(5 6 25 53 80 104 105 140 170 190 207 225)
 # As `bpt-convert demo`: the exclusion window (here in stored frames), the
 # acceptance ratio of the nearest to the median distance, the ground-truth
 # radius in metres.
-PLACEDB_OPTS=(--exclude 1 --ratio 0.5 --gt-radius 25)
+PLACEDB_OPTS=(--exclude 1 --ratio 0.55 --gt-radius 25)
 export CARGO_TERM_COLOR=never
 t_start=$(date +%s)
 
@@ -55,7 +55,7 @@ IMAGES=(
   "selftest-m4 thumbv7em-none-eabihf  mps2-an386  cortex-m4  300"
   "selftest-m0 thumbv6m-none-eabi     mps2-an385  cortex-m3  600"
   "submap-m4   thumbv7em-none-eabihf  mps2-an386  cortex-m4  600"
-  "placedb-m4  thumbv7em-none-eabihf  mps2-an386  cortex-m4  300"
+  "placedb-m4  thumbv7em-none-eabihf  mps2-an386  cortex-m4  600"
   "views-m4    thumbv7em-none-eabihf  mps2-an386  cortex-m4  120"
 )
 # fault-m4 must fail: it checks that a HardFault is reported and exits 1.
