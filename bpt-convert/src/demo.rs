@@ -51,6 +51,12 @@ use std::time::{Duration, Instant};
 /// Capacity of the demo's place database (ring buffer).
 pub const DEMO_CAPACITY: usize = 512;
 
+/// Default `--ratio`, calibrated for the shipped model
+/// (`models/calibrate_demo.py`, models/MODEL_CARD.md). The firmware's
+/// `tests/firmware/run.sh` reads this line, so that `placedb-m4` runs at the
+/// demo's operating point: keep it one literal on one line.
+pub const DEMO_RATIO: f32 = 0.55;
+
 /// Arguments of `bpt-convert demo`.
 #[derive(Args, Debug, Clone)]
 pub struct DemoArgs {
@@ -68,7 +74,7 @@ pub struct DemoArgs {
     pub exclude: usize,
     /// Relative threshold: accept the nearest match when its distance is at
     /// most RATIO x the median distance to the eligible stored descriptors.
-    #[arg(long, default_value_t = 0.55)]
+    #[arg(long, default_value_t = DEMO_RATIO)]
     pub ratio: f32,
     /// Absolute threshold on the L2 descriptor distance (overrides --ratio).
     #[arg(long)]

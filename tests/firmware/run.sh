@@ -34,9 +34,11 @@ TRAINED=${BPT_FW_TRAINED:-$ROOT/models/default.bpt}
 PLACEDB_SEQ=$ROOT/models/samples/sequence
 PLACEDB_FRAMES=(5 6 25 53 80 104 105 140 170 190 207 225)
 # As `bpt-convert demo`: the exclusion window (here in stored frames), the
-# acceptance ratio of the nearest to the median distance, the ground-truth
-# radius in metres.
-PLACEDB_OPTS=(--exclude 1 --ratio 0.55 --gt-radius 25)
+# acceptance ratio of the nearest to the median distance (the demo's default,
+# read from its one definition, DEMO_RATIO in bpt-convert/src/demo.rs), the
+# ground-truth radius in metres.
+DEMO_RATIO=$(sed -n 's/^pub const DEMO_RATIO: f32 = \([0-9.]*\);$/\1/p' "$ROOT/bpt-convert/src/demo.rs")
+PLACEDB_OPTS=(--exclude 1 --ratio "$DEMO_RATIO" --gt-radius 25)
 export CARGO_TERM_COLOR=never
 t_start=$(date +%s)
 
@@ -72,6 +74,8 @@ if [ $# -gt 0 ]; then
 fi
 
 die() { echo "error: $*" >&2; exit 2; }
+[[ $DEMO_RATIO =~ ^[0-9]+(\.[0-9]+)?$ ]] ||
+  die "no DEMO_RATIO literal in bpt-convert/src/demo.rs (run.sh reads the demo's --ratio there)"
 command -v qemu-system-arm >/dev/null ||
   die "qemu-system-arm not found (apt-get install -y qemu-system-arm)"
 installed=$(rustup target list --installed 2>/dev/null || true)
