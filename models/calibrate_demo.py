@@ -20,6 +20,9 @@ run j twice:
 It prints precision and recall for a range of ratios and the largest ratio
 whose precision is at least --precision (default 0.90). Descriptors are the
 PyTorch eval-mode outputs, which equal the runtime's to ~1e-6 (test_parity.py).
+The demo's default is that ratio for the shipped model, one literal:
+``DEMO_RATIO`` in ``bpt-convert/src/demo.rs`` (the firmware's ``run.sh`` reads
+it there for ``placedb-m4``).
 
 With --yaw-views 0,10,-10 the descriptor is the mean over the cloud turned
 about z by each angle, as `bpt-convert demo --yaw-views` computes it (outside
