@@ -2,6 +2,7 @@
 //! path against the naive twins) plus larger randomized cases, BPT's real
 //! shapes and long rows that cross the SIMD chunk limits.
 
+use bpt_core::format::{f16_to_f32, RealWeights};
 use bpt_core::kernels::selftest::{self, Event, Rng};
 use bpt_core::kernels::{self, naive, Kernels, Path};
 
@@ -252,6 +253,81 @@ fn gemm_bpt_shapes_bit_identical() {
     }
 }
 
+/// f16 and i8 weights through a path's `gemm_real` against the naive GEMM
+/// on the same weights widened.
+fn check_gemm_real(k: &Kernels, rows: usize, c_in: usize, c_out: usize, rng: &mut Rng) {
+    let x = rand_floats(rng, rows * c_in, 0);
+    let b = rand_floats(rng, c_out, 2);
+    let nw = c_in * c_out;
+    // f16: sign, exponents 2^-7 .. 2^7, any mantissa; and subnormals / zeros.
+    let h: Vec<u16> = (0..nw)
+        .map(|i| {
+            let r = rng.next_u32();
+            if i % 97 == 3 {
+                (r & 0x83FF) as u16
+            } else {
+                (((r >> 31) << 15) | ((8 + (r >> 10) % 15) << 10) | (r & 0x3FF)) as u16
+            }
+        })
+        .collect();
+    let scale: Vec<f32> = (0..c_out).map(|_| rng.float(1).abs() * 0.01).collect();
+    let q: Vec<i8> = (0..nw).map(|_| rng.next_u32() as i8).collect();
+    let forms = [
+        (
+            RealWeights::F16(&h),
+            h.iter().map(|&v| f16_to_f32(v)).collect::<Vec<f32>>(),
+        ),
+        (
+            RealWeights::I8 {
+                q: &q,
+                scale: &scale,
+            },
+            q.iter()
+                .enumerate()
+                .map(|(i, &v)| v as f32 * scale[i % c_out])
+                .collect(),
+        ),
+    ];
+    let mut wrow = vec![0.0; c_out];
+    for (w, wf) in &forms {
+        for bias in [Some(&b[..]), None] {
+            let mut got = vec![f32::NAN; rows * c_out];
+            let mut exp = vec![0.0; rows * c_out];
+            (k.gemm_real)(&x, rows, c_in, w, c_out, bias, &mut got, &mut wrow);
+            naive::gemm(&x, rows, c_in, wf, c_out, bias, &mut exp);
+            for (i, (g, e)) in got.iter().zip(&exp).enumerate() {
+                assert_eq!(
+                    g.to_bits(),
+                    e.to_bits(),
+                    "{:?} gemm_real {rows}x{c_in}x{c_out} at {i}: {g} vs {e}",
+                    k.path
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn gemm_real_bpt_shapes_bit_identical() {
+    let mut rng = Rng::new(31);
+    for k in available() {
+        // Stage 2's grouping convs (16 neighbours), a centroid's projection,
+        // the head; then odd sizes for the tails of every tiling.
+        for (rows, ci, co) in [
+            (16, 256, 512),
+            (16, 512, 512),
+            (1, 256, 512),
+            (1, 1024, 256),
+        ] {
+            check_gemm_real(&k, rows, ci, co, &mut rng);
+        }
+        for _ in 0..60 {
+            let (rows, c_in, c_out) = (rng.below(11), 1 + rng.below(40), 1 + rng.below(40));
+            check_gemm_real(&k, rows, c_in, c_out, &mut rng);
+        }
+    }
+}
+
 #[test]
 fn gemm_randomized_bit_identical() {
     let mut rng = Rng::new(19);
@@ -297,7 +373,21 @@ fn short_inputs_never_panic_and_agree() {
         for k in &paths {
             let mut out = vec![f32::NAN; olen];
             (k.gemm_f32)(&xf, rows, c_in, &wf, c_out, Some(&bf), &mut out);
-            let bits: Vec<u32> = out.iter().map(|v| v.to_bits()).collect();
+            let mut bits: Vec<u32> = out.iter().map(|v| v.to_bits()).collect();
+            // f16 and i8 weights of the same short lengths; a short scale
+            // means no weights at all.
+            let h: Vec<u16> = wf
+                .iter()
+                .map(|v| (v.to_bits() >> 16) as u16 & 0xBBFF)
+                .collect();
+            let q: Vec<i8> = wf.iter().map(|v| (v.to_bits() >> 7) as i8).collect();
+            let sc = &bf[..bf.len().min(c_out + 1).saturating_sub(olen % 2)];
+            let mut wrow = vec![0.0; c_out];
+            for w in [RealWeights::F16(&h), RealWeights::I8 { q: &q, scale: sc }] {
+                let mut out = vec![f32::NAN; olen];
+                (k.gemm_real)(&xf, rows, c_in, &w, c_out, Some(&bf), &mut out, &mut wrow);
+                bits.extend(out.iter().map(|v| v.to_bits()));
+            }
             match &firstf {
                 None => firstf = Some(bits),
                 Some(f) => assert_eq!(f, &bits, "{:?} gemm {rows}x{c_in}x{c_out}", k.path),

@@ -12,7 +12,7 @@
 //! | path | target | binary kernels | f32 GEMM | selected |
 //! |---|---|---|---|---|
 //! | `scalar` | any | `count_ones` on `u64` pairs, 4 outputs per tile | scalar rows (auto-vectorised across outputs) | fallback, or `force-scalar` |
-//! | `swar` | any (pure Rust) | SWAR tree merge of word pairs, byte counters folded late, 2 outputs per tile | scalar | `arm` + `target_os = "none"` (Cortex-M) |
+//! | `swar` | any (pure Rust) | SWAR tree merge of word pairs, byte counters folded late, 2 outputs per tile | [`blocked`]: 4x4 / 1x8 register-blocked mul+add in scalar registers (pure Rust) | `arm` + `target_os = "none"` (Cortex-M) |
 //! | `popcnt` | x86_64 | `scalar` compiled with POPCNT | scalar | POPCNT but no AVX2 |
 //! | `avx2` | x86_64 | nibble-table `vpshufb`, `vpsadbw` late reduction, 4/8 outputs per tile; rows of 1/2/4 words packed several per vector | 4x16 / 1x64 register-blocked mul+add | AVX2 |
 //! | `avx512` | x86_64, feature `avx512` | `vpopcntq` on zmm, 8 outputs per tile, shuffle-tree reduction; rows of 2/8 words packed | the AVX2 one | AVX-512F + VPOPCNTDQ |
@@ -43,6 +43,7 @@
 //!   channels beyond `w.len() / c_out` and rows beyond `x.len() / c_in`
 //!   contribute nothing; bias entries beyond `bias.len()` count as 0.
 
+pub mod blocked;
 pub mod naive;
 pub mod scalar;
 pub mod selftest;
@@ -57,7 +58,7 @@ mod aarch64;
 #[cfg(target_arch = "x86_64")]
 mod x86;
 
-use crate::format::{f16_to_f32, RealWeights};
+use crate::format::RealWeights;
 
 /// Signature of the [`xor_dots`] kernel of a path.
 pub type XorDotsFn = fn(x: &[u32], w: &[u32], stride: usize, nbits: usize, out: &mut [i32]);
@@ -76,6 +77,19 @@ pub type GemmF32Fn = fn(
     out: &mut [f32],
 );
 
+/// Signature of the GEMM of a path for f16 and i8 weights ([`gemm`]'s
+/// arguments; f32 weights may come too and are computed exactly alike).
+pub type GemmRealFn = fn(
+    x: &[f32],
+    rows: usize,
+    c_in: usize,
+    w: &RealWeights<'_>,
+    c_out: usize,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    wrow: &mut [f32],
+);
+
 /// One complete set of kernels. Every function is safe to call with any
 /// arguments (see the module docs on lengths); a set for a CPU extension is
 /// only handed out by [`Path::kernels`] when the running CPU has it.
@@ -91,6 +105,8 @@ pub struct Kernels {
     pub popcount: PopcountFn,
     /// See [`gemm`] (f32 weights).
     pub gemm_f32: GemmF32Fn,
+    /// See [`gemm`] (f16 and i8 weights).
+    pub gemm_real: GemmRealFn,
 }
 
 impl core::fmt::Debug for Kernels {
@@ -105,7 +121,7 @@ pub enum Path {
     /// Portable: `count_ones`, scalar f32 loops.
     Scalar,
     /// Portable software popcount for cores without a popcount instruction
-    /// (Cortex-M); scalar f32.
+    /// (Cortex-M); the register-blocked f32 GEMM of [`blocked`].
     Swar,
     /// x86_64 POPCNT; scalar f32.
     Popcnt,
@@ -269,28 +285,7 @@ pub fn gemm(
     debug_assert!(x.len() >= rows * c_in && out.len() >= rows * c_out);
     match *w {
         RealWeights::F32(w) => (active().gemm_f32)(x, rows, c_in, w, c_out, bias, out),
-        RealWeights::F16(h) => {
-            scalar::gemm_rows(x, rows, c_in, h.len(), c_out, bias, out, wrow, |i, dst| {
-                for (d, &v) in dst.iter_mut().zip(h.iter().skip(i * c_out)) {
-                    *d = f16_to_f32(v);
-                }
-            })
-        }
-        RealWeights::I8 { q, scale } => scalar::gemm_rows(
-            x,
-            rows,
-            c_in,
-            if scale.len() >= c_out { q.len() } else { 0 },
-            c_out,
-            bias,
-            out,
-            wrow,
-            |i, dst| {
-                for ((d, &v), &s) in dst.iter_mut().zip(q.iter().skip(i * c_out)).zip(scale) {
-                    *d = v as f32 * s;
-                }
-            },
-        ),
+        _ => (active().gemm_real)(x, rows, c_in, w, c_out, bias, out, wrow),
     }
 }
 

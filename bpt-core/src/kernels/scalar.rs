@@ -4,6 +4,7 @@
 
 use super::tiles::{self, op, BinArgs, BinKernels, DotTiles};
 use super::{bias_rows, GemmShape, Kernels, Path};
+use crate::format::{f16_to_f32, RealWeights};
 
 /// The portable path.
 pub const KERNELS: Kernels = tiles::kernels::<Scalar>(Path::Scalar, gemm_f32);
@@ -153,6 +154,46 @@ pub fn gemm_f32(
                 *d += xv * wv;
             }
         }
+    }
+}
+
+/// [`super::gemm`] for every weight form: f16 and i8 weights widened a row
+/// (one input channel) at a time into `wrow` by [`gemm_rows`].
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_real(
+    x: &[f32],
+    rows: usize,
+    c_in: usize,
+    w: &RealWeights<'_>,
+    c_out: usize,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    wrow: &mut [f32],
+) {
+    match *w {
+        RealWeights::F32(w) => gemm_f32(x, rows, c_in, w, c_out, bias, out),
+        RealWeights::F16(h) => {
+            gemm_rows(x, rows, c_in, h.len(), c_out, bias, out, wrow, |i, dst| {
+                for (d, &v) in dst.iter_mut().zip(h.iter().skip(i * c_out)) {
+                    *d = f16_to_f32(v);
+                }
+            })
+        }
+        RealWeights::I8 { q, scale } => gemm_rows(
+            x,
+            rows,
+            c_in,
+            if scale.len() >= c_out { q.len() } else { 0 },
+            c_out,
+            bias,
+            out,
+            wrow,
+            |i, dst| {
+                for ((d, &v), &s) in dst.iter_mut().zip(q.iter().skip(i * c_out)).zip(scale) {
+                    *d = v as f32 * s;
+                }
+            },
+        ),
     }
 }
 

@@ -15,7 +15,7 @@
 //! and without bias, compared bit for bit.
 
 use super::naive;
-use super::{Kernels, Path};
+use super::{GemmRealFn, Kernels, Path};
 use crate::attention;
 use crate::format::{f16_to_f32, RealWeights};
 
@@ -91,9 +91,7 @@ pub fn run_all_with(report: &mut dyn FnMut(Event)) -> Result<usize, SelftestFail
         }
     }
     // The entry points `debug_assert!` consistent lengths: no short inputs.
-    let cases = run_cases(&DISPATCH, "dispatch", false)?
-        + real_weights("dispatch")?
-        + attention_thresholds("dispatch")?;
+    let cases = run_cases(&DISPATCH, "dispatch", false)? + attention_thresholds("dispatch")?;
     report(Event::Dispatch {
         path: super::active().path,
         cases,
@@ -111,6 +109,7 @@ fn run_cases(k: &Kernels, name: &'static str, short: bool) -> Result<usize, Self
     let mut cases = binary(k, name, &mut rng, short)?;
     cases += popcounts(k, name, &mut rng)?;
     cases += gemms(k, name, &mut rng)?;
+    cases += real_weights(k.gemm_real, name)?;
     Ok(cases)
 }
 
@@ -142,6 +141,7 @@ const DISPATCH: Kernels = Kernels {
     and_dots: super::and_dots,
     popcount: super::popcount,
     gemm_f32: dispatch_gemm_f32,
+    gemm_real: super::gemm,
 };
 
 /// xorshift64* (Vigna): small, fast, good enough for test data.
@@ -446,8 +446,9 @@ fn gemms(k: &Kernels, name: &'static str, rng: &mut Rng) -> Result<usize, Selfte
     Ok(cases)
 }
 
-/// The f16 and i8 weight forms of the dispatching [`super::gemm`].
-fn real_weights(name: &'static str) -> Result<usize, SelftestFailure> {
+/// The f16 and i8 weight forms of a path's `gemm_real` (or of the
+/// dispatching [`super::gemm`]).
+fn real_weights(gemm: GemmRealFn, name: &'static str) -> Result<usize, SelftestFailure> {
     let mut rng = Rng::new(0xD1B5_4A32_D192_ED03);
     let mut xb = [0f32; GX_CAP];
     let mut wf = [0f32; GW_CAP];
@@ -480,7 +481,7 @@ fn real_weights(name: &'static str) -> Result<usize, SelftestFailure> {
             *f = f16_to_f32(*h);
         }
         let wts = RealWeights::F16(&wh[..nw]);
-        super::gemm(x, rows, c_in, &wts, c_out, bias, &mut got[..m], &mut wrow);
+        gemm(x, rows, c_in, &wts, c_out, bias, &mut got[..m], &mut wrow);
         naive::gemm(x, rows, c_in, &wf[..nw], c_out, bias, &mut exp[..m]);
         check_floats(name, "gemm_f16", shape, &got[..m], &exp[..m])?;
 
@@ -496,7 +497,7 @@ fn real_weights(name: &'static str) -> Result<usize, SelftestFailure> {
             q: &wq[..nw],
             scale: &sc[..c_out],
         };
-        super::gemm(x, rows, c_in, &wts, c_out, bias, &mut got[..m], &mut wrow);
+        gemm(x, rows, c_in, &wts, c_out, bias, &mut got[..m], &mut wrow);
         naive::gemm(x, rows, c_in, &wf[..nw], c_out, bias, &mut exp[..m]);
         check_floats(name, "gemm_i8", shape, &got[..m], &exp[..m])?;
         cases += 2;

@@ -27,12 +27,16 @@
 //! Pure safe Rust: it builds and is tested on every target, and is the
 //! dispatch choice on `cfg(all(target_arch = "arm", target_os = "none"))`.
 
-use super::scalar::{self, Scalar};
+use super::blocked;
+use super::scalar::Scalar;
 use super::tiles::{self, finish1, op, BinArgs, BinKernels};
 use super::{Kernels, Path};
 
-/// The software-popcount path (f32 kernels are the scalar ones).
-pub const KERNELS: Kernels = tiles::kernels::<Swar>(Path::Swar, scalar::gemm_f32);
+/// The software-popcount path, with the register-blocked GEMMs.
+pub const KERNELS: Kernels = Kernels {
+    gemm_real: blocked::gemm_real,
+    ..tiles::kernels::<Swar>(Path::Swar, blocked::gemm_f32)
+};
 
 const M1: u32 = 0x5555_5555;
 const M2: u32 = 0x3333_3333;

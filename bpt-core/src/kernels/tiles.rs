@@ -150,6 +150,7 @@ pub(crate) const fn kernels<K: BinKernels>(path: Path, gemm_f32: GemmF32Fn) -> K
         and_dots: and_dots::<K>,
         popcount: K::popcount,
         gemm_f32,
+        gemm_real: super::scalar::gemm_real,
     }
 }
 
