@@ -24,8 +24,12 @@
 //! instructions compute an output, never its value. Pure safe Rust, so it
 //! builds and is tested on every target (`Path::Swar`).
 //!
-//! Measured with QEMU's exact instruction counts on the emulated Cortex-M4F
-//! (`tests/firmware/run.sh`; figures in docs/FIRMWARE.md).
+//! Chosen by QEMU's exact instruction counts on the emulated Cortex-M4F
+//! (`tests/firmware/run.sh`; docs/FIRMWARE.md), per describe of the shipped
+//! v9 on `placedb-m4`: the scalar rows 4 207 M, these 4 x 4 tiles 1 840 M,
+//! 4 x 6 tiles 2 362 M (24 sums, 6 weights and an input do not fit the 32
+//! registers with the loop's temporaries, so sums spill); `small-m4` 18.5 M,
+//! 10.2 M and 11.9 M.
 #![forbid(unsafe_code)]
 
 use super::{bias_at, bias_rows, GemmShape};
