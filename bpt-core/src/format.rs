@@ -699,29 +699,39 @@ fn place<L>(t: &mut TransformerLayers<L>, kind: LayerKind, block: u8, layer: L) 
 }
 
 /// Widens an IEEE binary16 bit pattern to f32 (exact).
+#[inline]
 pub fn f16_to_f32(h: u16) -> f32 {
-    let sign = ((h as u32) & 0x8000) << 16;
-    let exp = ((h >> 10) & 0x1F) as u32;
-    let man = (h & 0x3FF) as u32;
-    let bits = if exp == 0 {
-        if man == 0 {
-            sign
-        } else {
-            // Subnormal: normalise.
-            let mut e = 127 - 15 + 1;
-            let mut m = man;
-            while m & 0x400 == 0 {
-                m <<= 1;
-                e -= 1;
-            }
-            sign | ((e as u32) << 23) | ((m & 0x3FF) << 13)
-        }
-    } else if exp == 0x1F {
-        sign | 0x7F80_0000 | (man << 13)
+    // Normal numbers (the common case) with one range check and a rebias
+    // of the exponent (15 -> 127); zeros, subnormals, infinities and NaNs
+    // out of line. Exact for every input: checked against
+    // `kernels::naive::f16_to_f32` on all 65 536 (bpt-core's tests and the
+    // device self-test).
+    let h = u32::from(h);
+    let sign = (h & 0x8000) << 16;
+    let em = h & 0x7FFF;
+    let bits = if em.wrapping_sub(0x0400) < 0x7800 {
+        (em << 13) + ((127 - 15) << 23)
     } else {
-        sign | ((exp + 127 - 15) << 23) | (man << 13)
+        f16_special(em)
     };
-    f32::from_bits(bits)
+    f32::from_bits(sign | bits)
+}
+
+/// The f32 bits (without sign) of a binary16 zero, subnormal, infinity or
+/// NaN, `em` being its bits without sign.
+#[cold]
+#[inline(never)]
+fn f16_special(em: u32) -> u32 {
+    if em >= 0x7C00 {
+        // Infinity or NaN (payload kept).
+        0x7F80_0000 | ((em & 0x3FF) << 13)
+    } else if em == 0 {
+        0
+    } else {
+        // Subnormal: shift the leading one to bit 10, lowering the exponent.
+        let lz = em.leading_zeros() - 21;
+        ((127 - 15 + 1 - lz) << 23) | (((em << lz) & 0x3FF) << 13)
+    }
 }
 
 impl<'a> Blob<'a> {
@@ -785,6 +795,16 @@ mod tests {
         assert_eq!(f16_to_f32(0x7BFF), 65504.0);
         assert!(f16_to_f32(0x7C00).is_infinite());
         assert_eq!(f16_to_f32(0x8000).to_bits(), 0x8000_0000);
+        assert_eq!(f16_to_f32(0x0400), 6.103_515_6e-5); // smallest normal
+        assert_eq!(f16_to_f32(0x03FF), 6.097_555e-5); // largest subnormal
+        assert_eq!(f16_to_f32(0x7E01).to_bits(), 0x7FC0_2000); // NaN payload kept
+        for h in 0..=u16::MAX {
+            assert_eq!(
+                f16_to_f32(h).to_bits(),
+                crate::kernels::naive::f16_to_f32(h).to_bits(),
+                "{h:#06x}"
+            );
+        }
     }
 
     #[test]

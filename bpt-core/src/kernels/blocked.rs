@@ -13,10 +13,12 @@
 //! - the 1-3 rows left over, and GEMMs of one row (a centroid's projection,
 //!   the head), take `1 x 8` tiles, then `1 x 1`.
 //!
-//! f16 and i8 weights ([`gemm_real`]) are widened in the tile, each weight
-//! as `scalar::gemm_rows` widens it (`f16_to_f32(h)`, `q as f32 * scale[o]`),
-//! so they too keep their sums in registers instead of widening a weight
-//! row into memory and walking the outputs for every row.
+//! f16 and i8 weights ([`gemm_real`]) are widened once per call, each weight
+//! as `scalar::gemm_rows` widens it (`f16_to_f32(h)`, `q as f32 * scale[o]`):
+//! for a strip of 4 outputs, the weights of as many inputs as the caller's
+//! `wrow` scratch holds are widened into it, and the same 4 x 4 tiles run
+//! over the strip, their sums waiting in `out` between strips of inputs.
+//! GEMMs of fewer than 4 rows widen in the 1 x 8 tile instead.
 //!
 //! Each output is `bias + x[0] w[0] + x[1] w[1] + ...` in ascending input
 //! order, one rounding per multiply and per add (Rust never contracts to
@@ -66,16 +68,137 @@ pub fn gemm_real(
     c_out: usize,
     bias: Option<&[f32]>,
     out: &mut [f32],
-    _wrow: &mut [f32],
+    wrow: &mut [f32],
 ) {
     match *w {
         RealWeights::F32(w) => gemm_dec(x, rows, c_in, w, c_out, bias, out, F32),
-        RealWeights::F16(h) => gemm_dec(x, rows, c_in, h, c_out, bias, out, F16),
+        RealWeights::F16(h) => gemm_strips(x, rows, c_in, h, c_out, bias, out, F16, wrow),
         RealWeights::I8 { q, scale } => {
             // As `super::gemm`: without a scale per output, no weights.
             let q = if scale.len() >= c_out { q } else { &[] };
-            gemm_dec(x, rows, c_in, q, c_out, bias, out, I8 { scale })
+            gemm_strips(x, rows, c_in, q, c_out, bias, out, I8 { scale }, wrow)
         }
+    }
+}
+
+/// The GEMM of stored (f16 / i8) weights, each widened once per call: for
+/// each strip of `C` outputs, the weights of `kb = wrow.len() / C` inputs at
+/// a time are widened into `wrow`, and every block of 4 rows (then every row
+/// left) adds those inputs' products to its sums, which wait in `out`
+/// between the blocks of inputs (f32 in memory, so nothing is rounded
+/// twice: the same bits as one pass). Columns past the last strip, GEMMs
+/// of fewer than 4 rows and a `wrow` shorter than `C` widen in the tile
+/// ([`gemm_dec`]'s tiles).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn gemm_strips<D: Widen>(
+    x: &[f32],
+    rows: usize,
+    c_in: usize,
+    w: &[D::W],
+    c_out: usize,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    d: D,
+    wrow: &mut [f32],
+) {
+    let kb = wrow.len() / C;
+    let Some(s) = GemmShape::new(x.len(), rows, c_in, w.len(), c_out, out.len()) else {
+        return;
+    };
+    // Fewer than 4 rows use each widened weight once anyway: widen in the
+    // tile (1 x 8), without the strip's store and load.
+    if kb == 0 || s.k == 0 || s.rows_x < R {
+        return gemm_dec(x, rows, c_in, w, c_out, bias, out, d);
+    }
+    let (n, k, rx) = (c_out, s.k, s.rows_x);
+    bias_rows(out, 0, s.rows_out, n, bias);
+    // GemmShape keeps rx * c_in <= x.len(), rx * n <= out.len(), k * n <= w.len().
+    let (Some(x), Some(out), Some(w)) = (x.get(..rx * c_in), out.get_mut(..rx * n), w.get(..k * n))
+    else {
+        return;
+    };
+    let mut o = 0;
+    while o + C <= n {
+        let mut i0 = 0;
+        while i0 < k {
+            let kk = kb.min(k - i0);
+            let strip = &mut wrow[..kk * C];
+            for (dst, wr) in strip.chunks_exact_mut(C).zip(w[i0 * n..].chunks_exact(n)) {
+                if let Some(wc) = wr.get(o..).and_then(|t| t.first_chunk::<C>()) {
+                    dst.copy_from_slice(&d.widen(wc, o));
+                }
+            }
+            let strip = &wrow[..kk * C];
+            let mut xb = x.chunks_exact(R * c_in);
+            let mut ob = out.chunks_exact_mut(R * n);
+            for (xr, or) in (&mut xb).zip(&mut ob) {
+                let mut acc = [[0f32; C]; R];
+                for (a, r) in acc.iter_mut().zip(or.chunks_exact(n)) {
+                    if let Some(src) = r.get(o..).and_then(|t| t.first_chunk::<C>()) {
+                        *a = *src;
+                    }
+                }
+                let mut xi = xr.chunks_exact(c_in);
+                let xa: [&[f32]; R] =
+                    core::array::from_fn(|_| xi.next().map_or(&[][..], |r| part(r, i0, kk)));
+                strip4(&xa, strip, &mut acc);
+                for (a, r) in acc.iter().zip(or.chunks_exact_mut(n)) {
+                    if let Some(dst) = r.get_mut(o..).and_then(|t| t.first_chunk_mut::<C>()) {
+                        *dst = *a;
+                    }
+                }
+            }
+            let rest = xb.remainder().chunks_exact(c_in);
+            for (xr, or) in rest.zip(ob.into_remainder().chunks_exact_mut(n)) {
+                if let Some(dst) = or.get_mut(o..).and_then(|t| t.first_chunk_mut::<C>()) {
+                    let mut a = *dst;
+                    for (wc, &v) in strip.chunks_exact(C).zip(part(xr, i0, kk)) {
+                        if let Some(wc) = wc.first_chunk::<C>() {
+                            mul_add(&mut a, v, wc);
+                        }
+                    }
+                    *dst = a;
+                }
+            }
+            i0 += kk;
+        }
+        o += C;
+    }
+    // The last `n % C` columns: whole sums from the bias, widened in the tile.
+    if o < n {
+        let x_rows = x.chunks_exact(c_in).map(|r| r.get(..k).unwrap_or(&[]));
+        for (xr, or) in x_rows.zip(out.chunks_exact_mut(n)) {
+            for oc in o..n {
+                let [a] = tile1::<D, 1>(xr, w, n, oc, bias, d);
+                if let Some(dst) = or.get_mut(oc) {
+                    *dst = a;
+                }
+            }
+        }
+    }
+}
+
+/// Inputs `i0 .. i0 + kk` of a row (empty if it is shorter).
+#[inline(always)]
+fn part(r: &[f32], i0: usize, kk: usize) -> &[f32] {
+    r.get(i0..i0 + kk).unwrap_or(&[])
+}
+
+/// `acc[r] += x[r][i] * strip[i]` for the inputs `i` of a strip (`strip`
+/// holds rows of `C` widened weights; each `x[r]` as many inputs).
+#[inline(always)]
+fn strip4(x: &[&[f32]; R], strip: &[f32], acc: &mut [[f32; C]; R]) {
+    let [x0, x1, x2, x3] = *x;
+    let [a0, a1, a2, a3] = acc;
+    for ((((wc, &v0), &v1), &v2), &v3) in strip.chunks_exact(C).zip(x0).zip(x1).zip(x2).zip(x3) {
+        let Some(wc) = wc.first_chunk::<C>() else {
+            break;
+        };
+        mul_add(a0, v0, wc);
+        mul_add(a1, v1, wc);
+        mul_add(a2, v2, wc);
+        mul_add(a3, v3, wc);
     }
 }
 

@@ -91,7 +91,9 @@ pub fn run_all_with(report: &mut dyn FnMut(Event)) -> Result<usize, SelftestFail
         }
     }
     // The entry points `debug_assert!` consistent lengths: no short inputs.
-    let cases = run_cases(&DISPATCH, "dispatch", false)? + attention_thresholds("dispatch")?;
+    let cases = run_cases(&DISPATCH, "dispatch", false)?
+        + attention_thresholds("dispatch")?
+        + f16_widening("dispatch")?;
     report(Event::Dispatch {
         path: super::active().path,
         cases,
@@ -481,7 +483,16 @@ fn real_weights(gemm: GemmRealFn, name: &'static str) -> Result<usize, SelftestF
             *f = f16_to_f32(*h);
         }
         let wts = RealWeights::F16(&wh[..nw]);
-        gemm(x, rows, c_in, &wts, c_out, bias, &mut got[..m], &mut wrow);
+        gemm(
+            x,
+            rows,
+            c_in,
+            &wts,
+            c_out,
+            bias,
+            &mut got[..m],
+            &mut wrow[..c_out],
+        );
         naive::gemm(x, rows, c_in, &wf[..nw], c_out, bias, &mut exp[..m]);
         check_floats(name, "gemm_f16", shape, &got[..m], &exp[..m])?;
 
@@ -497,12 +508,33 @@ fn real_weights(gemm: GemmRealFn, name: &'static str) -> Result<usize, SelftestF
             q: &wq[..nw],
             scale: &sc[..c_out],
         };
-        gemm(x, rows, c_in, &wts, c_out, bias, &mut got[..m], &mut wrow);
+        gemm(
+            x,
+            rows,
+            c_in,
+            &wts,
+            c_out,
+            bias,
+            &mut got[..m],
+            &mut wrow[..c_out],
+        );
         naive::gemm(x, rows, c_in, &wf[..nw], c_out, bias, &mut exp[..m]);
         check_floats(name, "gemm_i8", shape, &got[..m], &exp[..m])?;
         cases += 2;
     }
     Ok(cases)
+}
+
+/// [`f16_to_f32`] against [`naive::f16_to_f32`] on every bit pattern (shape
+/// `[pattern, 0, 0, 0]`, values as bits).
+fn f16_widening(name: &'static str) -> Result<usize, SelftestFailure> {
+    for h in 0..=u16::MAX {
+        let (got, exp) = (f16_to_f32(h).to_bits(), naive::f16_to_f32(h).to_bits());
+        if got != exp {
+            return Err(fail(name, "f16_to_f32", [h as usize, 0, 0, 0], 0, exp, got));
+        }
+    }
+    Ok(1 << 16)
 }
 
 /// [`attention::column_threshold`] against its f64 twin [`attention::bit`]:
