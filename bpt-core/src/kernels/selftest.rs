@@ -482,19 +482,22 @@ fn real_weights(gemm: GemmRealFn, name: &'static str) -> Result<usize, SelftestF
             *h = (((r >> 31) << 15) | ((8 + (r >> 10) % 15) << 10) | (r & 0x3FF)) as u16;
             *f = f16_to_f32(*h);
         }
-        let wts = RealWeights::F16(&wh[..nw]);
-        gemm(
-            x,
-            rows,
-            c_in,
-            &wts,
-            c_out,
-            bias,
-            &mut got[..m],
-            &mut wrow[..c_out],
-        );
-        naive::gemm(x, rows, c_in, &wf[..nw], c_out, bias, &mut exp[..m]);
-        check_floats(name, "gemm_f16", shape, &got[..m], &exp[..m])?;
+        // `gemm` on `wts` against the naive GEMM on their widened values `wf`.
+        let mut check = |wts: &RealWeights<'_>, wf: &[f32], kernel| {
+            gemm(
+                x,
+                rows,
+                c_in,
+                wts,
+                c_out,
+                bias,
+                &mut got[..m],
+                &mut wrow[..c_out],
+            );
+            naive::gemm(x, rows, c_in, wf, c_out, bias, &mut exp[..m]);
+            check_floats(name, kernel, shape, &got[..m], &exp[..m])
+        };
+        check(&RealWeights::F16(&wh[..nw]), &wf[..nw], "gemm_f16")?;
 
         // i8 with a per-output scale.
         for v in sc.iter_mut() {
@@ -508,18 +511,7 @@ fn real_weights(gemm: GemmRealFn, name: &'static str) -> Result<usize, SelftestF
             q: &wq[..nw],
             scale: &sc[..c_out],
         };
-        gemm(
-            x,
-            rows,
-            c_in,
-            &wts,
-            c_out,
-            bias,
-            &mut got[..m],
-            &mut wrow[..c_out],
-        );
-        naive::gemm(x, rows, c_in, &wf[..nw], c_out, bias, &mut exp[..m]);
-        check_floats(name, "gemm_i8", shape, &got[..m], &exp[..m])?;
+        check(&wts, &wf[..nw], "gemm_i8")?;
         cases += 2;
     }
     Ok(cases)
