@@ -1,6 +1,7 @@
-//! A register-blocked f32 GEMM in safe Rust, for cores whose FPU has scalar
+//! A register-blocked GEMM in safe Rust, for cores whose FPU has scalar
 //! registers only (Cortex-M4F's FPv4-SP and Cortex-M7's FPv5: 32
-//! single-precision registers, no vectors). The `swar` path's `gemm_f32`.
+//! single-precision registers, no vectors). The `swar` path's `gemm_f32`
+//! and `gemm_real`.
 //!
 //! `scalar::gemm_f32` walks one output row per input channel, so every
 //! multiply-add loads and stores its output: on an M4 that is about five
@@ -57,8 +58,8 @@ pub fn gemm_f32(
     gemm_dec(x, rows, c_in, w, c_out, bias, out, F32)
 }
 
-/// [`super::gemm`] for every weight form (`wrow` is not needed: weights are
-/// widened in the tiles).
+/// [`super::gemm`] for every weight form: f16 and i8 weights are widened
+/// into `wrow` a strip at a time (`gemm_strips`), f32 weights read in place.
 #[allow(clippy::too_many_arguments)]
 pub fn gemm_real(
     x: &[f32],
@@ -386,9 +387,10 @@ fn mul_add<const CC: usize>(acc: &mut [f32; CC], xv: f32, w: &[f32; CC]) {
 }
 
 /// The `4 x CC` sums at outputs `o .. o + CC` (`o + CC <= n`) of four rows
-/// `x`, with `w` holding rows of `n` weights (read through `d`), one per input: the bias, then
-/// one multiply and one add per input in ascending input order. The input
-/// count is the shortest of the rows and `w`'s (all equal when called).
+/// `x`, with `w` holding rows of `n` weights (read through `d`), one per
+/// input: the bias, then one multiply and one add per input in ascending
+/// input order. The input count is the shortest of the rows and `w`'s (all
+/// equal when called).
 #[inline(always)]
 fn tile4<D: Widen, const CC: usize>(
     x: &[&[f32]; R],

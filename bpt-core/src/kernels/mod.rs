@@ -121,7 +121,7 @@ pub enum Path {
     /// Portable: `count_ones`, scalar f32 loops.
     Scalar,
     /// Portable software popcount for cores without a popcount instruction
-    /// (Cortex-M); the register-blocked f32 GEMM of [`blocked`].
+    /// (Cortex-M); the register-blocked GEMMs of [`blocked`].
     Swar,
     /// x86_64 POPCNT; scalar f32.
     Popcnt,
