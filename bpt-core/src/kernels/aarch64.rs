@@ -13,11 +13,14 @@
 
 use core::arch::aarch64::*;
 
-use super::gemm_tiles::{self, Gemm, GemmRaw, GemmTiles};
+use super::gemm_tiles::{self, Gemm, GemmRaw, GemmTiles, RealGemm};
 use super::tiles::{self, op, BinArgs, BinKernels};
 use super::{bias_at, scalar, Kernels, Path};
 
-const NEON: Kernels = tiles::kernels::<Neon>(Path::Neon, gemm_tiles::gemm_f32::<Neon>);
+const NEON: Kernels = Kernels {
+    gemm_real: gemm_tiles::gemm_real::<Neon>,
+    ..tiles::kernels::<Neon>(Path::Neon, gemm_tiles::gemm_f32::<Neon>)
+};
 
 fn has_neon() -> bool {
     cfg!(target_feature = "neon")
@@ -253,20 +256,24 @@ impl GemmTiles for Neon {
     const LANES: usize = 4;
 
     #[inline(always)]
-    fn tile<const R: usize, const V: usize>(g: &mut Gemm<'_>, r0: usize, o0: usize) {
+    fn tile<const R: usize, const V: usize, const ACC: bool>(
+        g: &mut Gemm<'_>,
+        r0: usize,
+        o0: usize,
+    ) {
         if g.holds(r0, R, o0, 4 * V) {
             // SAFETY: reachable only through `NEON`, handed out when the
             // target has NEON; the tile lies inside `g` (just checked).
-            unsafe { tile::<R, V>(&g.raw(), r0, o0) }
+            unsafe { tile::<R, V, ACC>(&g.raw(), r0, o0) }
         }
     }
 
     /// Columns `o0 .. n` (< 4): the same sums, one lane at a time.
     #[inline(always)]
-    fn tail<const R: usize>(g: &mut Gemm<'_>, r0: usize, o0: usize) {
+    fn tail<const R: usize, const ACC: bool>(g: &mut Gemm<'_>, r0: usize, o0: usize) {
         for r in r0..r0.saturating_add(R) {
             for o in o0..g.n() {
-                g.one(r, o);
+                g.one::<ACC>(r, o);
             }
         }
     }
@@ -275,12 +282,24 @@ impl GemmTiles for Neon {
         // SAFETY: as in `tile`.
         unsafe { gemm_neon(g) }
     }
+
+    fn run_real(a: RealGemm<'_, '_>) {
+        // SAFETY: as in `tile`.
+        unsafe { gemm_real_neon(a) }
+    }
 }
 
 /// Register-blocked 4 x 16 (16 q accumulators), 1 x 32 for single rows.
 #[target_feature(enable = "neon")]
 fn gemm_neon(g: &mut Gemm<'_>) {
-    gemm_tiles::gemm::<Neon, 4>(g)
+    gemm_tiles::gemm::<Neon, 4, false>(g)
+}
+
+/// The real GEMM of `NEON`: f16/i8 weights widened in panels of 16
+/// outputs ([`gemm_tiles::real`]).
+#[target_feature(enable = "neon")]
+fn gemm_real_neon(a: RealGemm<'_, '_>) {
+    gemm_tiles::real::<Neon, 4>(a)
 }
 
 /// Bias lanes `o .. o + 4` (0 where absent).
@@ -303,18 +322,34 @@ fn bias4(bias: Option<&[f32]>, o: usize) -> float32x4_t {
     }
 }
 
-/// The `R x 4V` tile at rows `r0 ..`, columns `o0 ..`.
+/// The `R x 4V` tile at rows `r0 ..`, columns `o0 ..`, from the bias or
+/// (`ACC`) from `out`.
 ///
 /// # Safety
 /// NEON; `g` as documented; `r0 + R <= g.rows`, `o0 + 4 V <= g.n`.
 #[inline]
 #[target_feature(enable = "neon")]
-unsafe fn tile<const R: usize, const V: usize>(g: &GemmRaw<'_>, r0: usize, o0: usize) {
+unsafe fn tile<const R: usize, const V: usize, const ACC: bool>(
+    g: &GemmRaw<'_>,
+    r0: usize,
+    o0: usize,
+) {
     let mut acc = [[vdupq_n_f32(0.0); V]; R];
-    for v in 0..V {
-        let b = bias4(g.bias, o0 + 4 * v);
-        for a in acc.iter_mut() {
-            a[v] = b;
+    if ACC {
+        for (r, a) in acc.iter_mut().enumerate() {
+            // SAFETY: output row r0 + r < rows, columns o0 .. o0 + 4V <= n.
+            let orow = unsafe { g.out.add((r0 + r) * g.os + o0) };
+            for (v, av) in a.iter_mut().enumerate() {
+                // SAFETY: as above.
+                *av = unsafe { vld1q_f32(orow.add(4 * v)) };
+            }
+        }
+    } else {
+        for v in 0..V {
+            let b = bias4(g.bias, o0 + 4 * v);
+            for a in acc.iter_mut() {
+                a[v] = b;
+            }
         }
     }
     // SAFETY: row r0 + r < rows of x, column i < k <= xs; weight row i < k,
@@ -335,7 +370,7 @@ unsafe fn tile<const R: usize, const V: usize>(g: &GemmRaw<'_>, r0: usize, o0: u
             }
         }
         for (r, a) in acc.iter().enumerate() {
-            let orow = g.out.add((r0 + r) * g.n + o0);
+            let orow = g.out.add((r0 + r) * g.os + o0);
             for (v, &av) in a.iter().enumerate() {
                 vst1q_f32(orow.add(4 * v), av);
             }

@@ -35,8 +35,9 @@
 //! 10.2 M and 11.9 M.
 #![forbid(unsafe_code)]
 
+use super::widen::{Widen, F16, F32, I8};
 use super::{bias_at, bias_rows, GemmShape};
-use crate::format::{f16_to_f32, RealWeights};
+use crate::format::RealWeights;
 
 /// Rows of a tile in blocks of several rows.
 const R: usize = 4;
@@ -75,9 +76,8 @@ pub fn gemm_real(
         RealWeights::F32(w) => gemm_dec(x, rows, c_in, w, c_out, bias, out, F32),
         RealWeights::F16(h) => gemm_strips(x, rows, c_in, h, c_out, bias, out, F16, wrow),
         RealWeights::I8 { q, scale } => {
-            // As `super::gemm`: without a scale per output, no weights.
-            let q = if scale.len() >= c_out { q } else { &[] };
-            gemm_strips(x, rows, c_in, q, c_out, bias, out, I8 { scale }, wrow)
+            let (q, d) = I8::form(q, scale, c_out);
+            gemm_strips(x, rows, c_in, q, c_out, bias, out, d, wrow)
         }
     }
 }
@@ -200,60 +200,6 @@ fn strip4(x: &[&[f32]; R], strip: &[f32], acc: &mut [[f32; C]; R]) {
         mul_add(a1, v1, wc);
         mul_add(a2, v2, wc);
         mul_add(a3, v3, wc);
-    }
-}
-
-/// How a tile reads its weights: `CC` stored weights of one input, starting
-/// at output `o`, as f32.
-trait Widen: Copy {
-    /// The stored weight.
-    type W: Copy;
-    /// The weights `w` (outputs `o .. o + CC`) as f32.
-    fn widen<const CC: usize>(self, w: &[Self::W; CC], o: usize) -> [f32; CC];
-}
-
-/// f32 weights.
-#[derive(Clone, Copy)]
-struct F32;
-
-impl Widen for F32 {
-    type W = f32;
-    #[inline(always)]
-    fn widen<const CC: usize>(self, w: &[f32; CC], _o: usize) -> [f32; CC] {
-        *w
-    }
-}
-
-/// IEEE binary16 weights.
-#[derive(Clone, Copy)]
-struct F16;
-
-impl Widen for F16 {
-    type W = u16;
-    #[inline(always)]
-    fn widen<const CC: usize>(self, w: &[u16; CC], _o: usize) -> [f32; CC] {
-        w.map(f16_to_f32)
-    }
-}
-
-/// i8 weights times the scale of their output (`scale` holds at least one
-/// per output; outputs past it read 0, which `gemm_real` rules out).
-#[derive(Clone, Copy)]
-struct I8<'a> {
-    scale: &'a [f32],
-}
-
-impl Widen for I8<'_> {
-    type W = i8;
-    #[inline(always)]
-    fn widen<const CC: usize>(self, w: &[i8; CC], o: usize) -> [f32; CC] {
-        let mut v = [0f32; CC];
-        if let Some(s) = self.scale.get(o..).and_then(|t| t.first_chunk::<CC>()) {
-            for ((d, &q), &sc) in v.iter_mut().zip(w).zip(s) {
-                *d = q as f32 * sc;
-            }
-        }
-        v
     }
 }
 

@@ -9,14 +9,14 @@
 //! A [`Path`] is one complete set of kernels ([`Kernels`]). Which one the
 //! entry points use is decided once:
 //!
-//! | path | target | binary kernels | f32 GEMM | selected |
+//! | path | target | binary kernels | real GEMM (f32; f16 / i8 weights) | selected |
 //! |---|---|---|---|---|
-//! | `scalar` | any | `count_ones` on `u64` pairs, 4 outputs per tile | scalar rows (auto-vectorised across outputs) | fallback, or `force-scalar` |
-//! | `swar` | any (pure Rust) | SWAR tree merge of word pairs, byte counters folded late, 2 outputs per tile | [`blocked`]: 4x4 / 1x8 register-blocked mul+add in scalar registers (pure Rust) | `arm` + `target_os = "none"` (Cortex-M) |
+//! | `scalar` | any | `count_ones` on `u64` pairs, 4 outputs per tile | scalar rows (auto-vectorised across outputs); f16 / i8 widened a row at a time | fallback, or `force-scalar` |
+//! | `swar` | any (pure Rust) | SWAR tree merge of word pairs, byte counters folded late, 2 outputs per tile | [`blocked`]: 4x4 / 1x8 register-blocked mul+add in scalar registers (pure Rust); f16 / i8 widened in strips of 4 outputs | `arm` + `target_os = "none"` (Cortex-M) |
 //! | `popcnt` | x86_64 | `scalar` compiled with POPCNT | scalar | POPCNT but no AVX2 |
-//! | `avx2` | x86_64 | nibble-table `vpshufb`, `vpsadbw` late reduction, 4/8 outputs per tile; rows of 1/2/4 words packed several per vector | 4x16 / 1x64 register-blocked mul+add | AVX2 |
-//! | `avx512` | x86_64, feature `avx512` | `vpopcntq` on zmm, 8 outputs per tile, shuffle-tree reduction; rows of 2/8 words packed | the AVX2 one | AVX-512F + VPOPCNTDQ |
-//! | `neon` | aarch64 | `vcntq_u8`, 4 outputs per tile, pairwise late reduction; rows of 2 words packed | 4x16 / 1x32 register-blocked mul+add | NEON (baseline) |
+//! | `avx2` | x86_64 | nibble-table `vpshufb`, `vpsadbw` late reduction, 4/8 outputs per tile; rows of 1/2/4 words packed several per vector | 4x16 / 1x64 register-blocked mul+add; f16 / i8 widened in panels of 16 outputs, the same tiles | AVX2 |
+//! | `avx512` | x86_64, feature `avx512` | `vpopcntq` on zmm, 8 outputs per tile, shuffle-tree reduction; rows of 2/8 words packed | the AVX2 ones | AVX-512F + VPOPCNTDQ |
+//! | `neon` | aarch64 | `vcntq_u8`, 4 outputs per tile, pairwise late reduction; rows of 2 words packed | 4x16 / 1x32 register-blocked mul+add; f16 / i8 as AVX2 | NEON (baseline) |
 //!
 //! On x86_64 with the `std` feature the choice is made at run time
 //! (`is_x86_feature_detected!`, cached); without `std` it is made at compile
@@ -52,6 +52,7 @@ pub mod swar;
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 mod gemm_tiles;
 mod tiles;
+mod widen;
 
 #[cfg(target_arch = "aarch64")]
 mod aarch64;

@@ -3,8 +3,9 @@
 //! these; the x86 POPCNT path is this code compiled with POPCNT.
 
 use super::tiles::{self, op, BinArgs, BinKernels, DotTiles};
+use super::widen::{Widen, F16, I8};
 use super::{bias_rows, GemmShape, Kernels, Path};
-use crate::format::{f16_to_f32, RealWeights};
+use crate::format::RealWeights;
 
 /// The portable path.
 pub const KERNELS: Kernels = tiles::kernels::<Scalar>(Path::Scalar, gemm_f32);
@@ -172,29 +173,31 @@ pub fn gemm_real(
 ) {
     match *w {
         RealWeights::F32(w) => gemm_f32(x, rows, c_in, w, c_out, bias, out),
-        RealWeights::F16(h) => {
-            gemm_rows(x, rows, c_in, h.len(), c_out, bias, out, wrow, |i, dst| {
-                for (d, &v) in dst.iter_mut().zip(h.iter().skip(i * c_out)) {
-                    *d = f16_to_f32(v);
-                }
-            })
+        RealWeights::F16(h) => gemm_widened(x, rows, c_in, h, c_out, bias, out, wrow, F16),
+        RealWeights::I8 { q, scale } => {
+            let (q, d) = I8::form(q, scale, c_out);
+            gemm_widened(x, rows, c_in, q, c_out, bias, out, wrow, d)
         }
-        RealWeights::I8 { q, scale } => gemm_rows(
-            x,
-            rows,
-            c_in,
-            if scale.len() >= c_out { q.len() } else { 0 },
-            c_out,
-            bias,
-            out,
-            wrow,
-            |i, dst| {
-                for ((d, &v), &s) in dst.iter_mut().zip(q.iter().skip(i * c_out)).zip(scale) {
-                    *d = v as f32 * s;
-                }
-            },
-        ),
     }
+}
+
+/// [`gemm_rows`] over stored weights `w`, each row widened by `d`.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn gemm_widened<D: Widen>(
+    x: &[f32],
+    rows: usize,
+    c_in: usize,
+    w: &[D::W],
+    c_out: usize,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    wrow: &mut [f32],
+    d: D,
+) {
+    gemm_rows(x, rows, c_in, w.len(), c_out, bias, out, wrow, |i, dst| {
+        d.widen_into(w.get(i * c_out..).unwrap_or(&[]), 0, dst)
+    })
 }
 
 /// GEMM over weight rows produced by `row(i, dst)` (for widened f16/i8 weights).

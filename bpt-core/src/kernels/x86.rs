@@ -14,7 +14,7 @@
 
 use core::arch::x86_64::*;
 
-use super::gemm_tiles::{self, Gemm, GemmRaw, GemmTiles};
+use super::gemm_tiles::{self, Gemm, GemmRaw, GemmTiles, RealGemm};
 use super::scalar::{self, Scalar};
 use super::tiles::{self, BinArgs, BinKernels};
 use super::{bias_at, Kernels, Path};
@@ -75,7 +75,10 @@ fn has_avx2() -> bool {
 
 const POPCNT: Kernels = tiles::kernels::<Popcnt>(Path::Popcnt, scalar::gemm_f32);
 
-const AVX2: Kernels = tiles::kernels::<Avx2>(Path::Avx2, gemm_tiles::gemm_f32::<Avx2>);
+const AVX2: Kernels = Kernels {
+    gemm_real: gemm_tiles::gemm_real::<Avx2>,
+    ..tiles::kernels::<Avx2>(Path::Avx2, gemm_tiles::gemm_f32::<Avx2>)
+};
 
 /// The POPCNT set, if the CPU has POPCNT.
 pub(super) fn popcnt_kernels() -> Option<Kernels> {
@@ -582,20 +585,24 @@ impl GemmTiles for Avx2 {
     const LANES: usize = 8;
 
     #[inline(always)]
-    fn tile<const R: usize, const V: usize>(g: &mut Gemm<'_>, r0: usize, o0: usize) {
+    fn tile<const R: usize, const V: usize, const ACC: bool>(
+        g: &mut Gemm<'_>,
+        r0: usize,
+        o0: usize,
+    ) {
         if g.holds(r0, R, o0, 8 * V) {
             // SAFETY: reachable only through `AVX2` / `AVX512`, handed out
             // after `has_avx2()`; the tile lies inside `g` (just checked).
-            unsafe { tile::<R, V>(&g.raw(), r0, o0) }
+            unsafe { tile::<R, V, ACC>(&g.raw(), r0, o0) }
         }
     }
 
     #[inline(always)]
-    fn tail<const R: usize>(g: &mut Gemm<'_>, r0: usize, o0: usize) {
+    fn tail<const R: usize, const ACC: bool>(g: &mut Gemm<'_>, r0: usize, o0: usize) {
         let t = g.n().wrapping_sub(o0);
         if t < 8 && g.holds(r0, R, o0, t) {
             // SAFETY: as in `tile`, with t < 8 columns.
-            unsafe { tile_tail::<R>(&g.raw(), r0, o0, t) }
+            unsafe { tile_tail::<R, ACC>(&g.raw(), r0, o0, t) }
         }
     }
 
@@ -603,13 +610,25 @@ impl GemmTiles for Avx2 {
         // SAFETY: as in `tile`.
         unsafe { gemm_avx2(g) }
     }
+
+    fn run_real(a: RealGemm<'_, '_>) {
+        // SAFETY: as in `tile`.
+        unsafe { gemm_real_avx2(a) }
+    }
 }
 
 /// Register-blocked 4 x 16 (8 ymm accumulators), 1 x 64 for single rows,
 /// masked tail columns.
 #[target_feature(enable = "avx2")]
 fn gemm_avx2(g: &mut Gemm<'_>) {
-    gemm_tiles::gemm::<Avx2, 2>(g)
+    gemm_tiles::gemm::<Avx2, 2, false>(g)
+}
+
+/// The real GEMM of `AVX2` (and `AVX512`): f16/i8 weights widened in panels of 16
+/// outputs ([`gemm_tiles::real`]).
+#[target_feature(enable = "avx2")]
+fn gemm_real_avx2(a: RealGemm<'_, '_>) {
+    gemm_tiles::real::<Avx2, 2>(a)
 }
 
 /// Bias lanes `o .. o + 8` (0 where absent).
@@ -630,18 +649,34 @@ fn bias8(bias: Option<&[f32]>, o: usize) -> __m256 {
     }
 }
 
-/// The `R x 8V` tile at rows `r0 ..`, columns `o0 ..`.
+/// The `R x 8V` tile at rows `r0 ..`, columns `o0 ..`, from the bias or
+/// (`ACC`) from `out`.
 ///
 /// # Safety
 /// AVX2; `g` as documented; `r0 + R <= g.rows`, `o0 + 8 V <= g.n`.
 #[inline]
 #[target_feature(enable = "avx2")]
-unsafe fn tile<const R: usize, const V: usize>(g: &GemmRaw<'_>, r0: usize, o0: usize) {
+unsafe fn tile<const R: usize, const V: usize, const ACC: bool>(
+    g: &GemmRaw<'_>,
+    r0: usize,
+    o0: usize,
+) {
     let mut acc = [[_mm256_setzero_ps(); V]; R];
-    for v in 0..V {
-        let b = bias8(g.bias, o0 + 8 * v);
-        for a in acc.iter_mut() {
-            a[v] = b;
+    if ACC {
+        for (r, a) in acc.iter_mut().enumerate() {
+            // SAFETY: output row r0 + r < rows, columns o0 .. o0 + 8V <= n.
+            let orow = unsafe { g.out.add((r0 + r) * g.os + o0) };
+            for (v, av) in a.iter_mut().enumerate() {
+                // SAFETY: as above.
+                *av = unsafe { _mm256_loadu_ps(orow.add(8 * v)) };
+            }
+        }
+    } else {
+        for v in 0..V {
+            let b = bias8(g.bias, o0 + 8 * v);
+            for a in acc.iter_mut() {
+                a[v] = b;
+            }
         }
     }
     // SAFETY: row r0 + r < rows of x, column i < k <= xs; weight row i < k,
@@ -662,7 +697,7 @@ unsafe fn tile<const R: usize, const V: usize>(g: &GemmRaw<'_>, r0: usize, o0: u
             }
         }
         for (r, a) in acc.iter().enumerate() {
-            let orow = g.out.add((r0 + r) * g.n + o0);
+            let orow = g.out.add((r0 + r) * g.os + o0);
             for (v, &av) in a.iter().enumerate() {
                 _mm256_storeu_ps(orow.add(8 * v), av);
             }
@@ -670,16 +705,28 @@ unsafe fn tile<const R: usize, const V: usize>(g: &GemmRaw<'_>, r0: usize, o0: u
     }
 }
 
-/// The `R x t` tile (t < 8 columns) at rows `r0 ..`, columns `o0 .. o0 + t`.
+/// The `R x t` tile (t < 8 columns) at rows `r0 ..`, columns `o0 .. o0 + t`,
+/// from the bias or (`ACC`) from `out`.
 ///
 /// # Safety
 /// AVX2; `g` as documented; `r0 + R <= g.rows`, `o0 + t == g.n`, `t < 8`.
 #[inline]
 #[target_feature(enable = "avx2")]
-unsafe fn tile_tail<const R: usize>(g: &GemmRaw<'_>, r0: usize, o0: usize, t: usize) {
+unsafe fn tile_tail<const R: usize, const ACC: bool>(
+    g: &GemmRaw<'_>,
+    r0: usize,
+    o0: usize,
+    t: usize,
+) {
     let m = tail_mask(t);
-    let b = bias8(g.bias, o0);
-    let mut acc = [b; R];
+    let mut acc = [bias8(g.bias, o0); R];
+    if ACC {
+        for (r, a) in acc.iter_mut().enumerate() {
+            // SAFETY: output row r0 + r < rows, columns o0 .. o0 + t (the
+            // mask disables the rest: masked lanes are not accessed).
+            *a = unsafe { _mm256_maskload_ps(g.out.add((r0 + r) * g.os + o0), m) };
+        }
+    }
     // SAFETY: as in `tile`, with the weight and output columns o0 .. o0 + t
     // (the mask disables the rest: masked lanes are not accessed).
     unsafe {
@@ -692,7 +739,7 @@ unsafe fn tile_tail<const R: usize>(g: &GemmRaw<'_>, r0: usize, o0: usize, t: us
             }
         }
         for (r, &a) in acc.iter().enumerate() {
-            _mm256_maskstore_ps(g.out.add((r0 + r) * g.n + o0), m, a);
+            _mm256_maskstore_ps(g.out.add((r0 + r) * g.os + o0), m, a);
         }
     }
 }

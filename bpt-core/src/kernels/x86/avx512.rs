@@ -1,4 +1,4 @@
-//! AVX-512 VPOPCNTDQ binary kernels (the f32 GEMM stays the AVX2 one):
+//! AVX-512 VPOPCNTDQ binary kernels (the real GEMMs stay the AVX2 ones):
 //! `vpopcntq` on zmm, 8 outputs per tile, a shuffle-tree late reduction;
 //! rows of 2 and 8 words stored back to back are packed 8 / 2 per zmm.
 //!
@@ -34,7 +34,10 @@ pub(super) fn has_avx512() -> bool {
 }
 
 /// The set; handed out by the parent only after [`has_avx512`].
-pub(super) const AVX512: Kernels = tiles::kernels::<Avx512>(Path::Avx512, AVX2.gemm_f32);
+pub(super) const AVX512: Kernels = Kernels {
+    gemm_real: AVX2.gemm_real,
+    ..tiles::kernels::<Avx512>(Path::Avx512, AVX2.gemm_f32)
+};
 
 /// The AVX-512 binary kernels: reachable only through `AVX512`, handed out
 /// after `has_avx512()`.
