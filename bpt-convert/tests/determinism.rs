@@ -22,11 +22,14 @@
 //! Under qemu the default models take minutes (about 8 on this machine);
 //! `BPT_DETERMINISM_MODELS=small.binary,small.fp` restricts the check to
 //! the models named (`small.binary`, `small.fp`, `default.binary`,
-//! `default.fp`).
+//! `default.fp`, and the binary ones with f16 / i8 real layers,
+//! `small.binary.f16`, `small.binary.i8`, `default.binary.f16`,
+//! `default.binary.i8`).
 
 mod common;
 
-use bpt_core::Precision;
+use bpt_convert::convert::Options;
+use bpt_core::{Precision, RealDtype};
 use common::*;
 use serde_json::{json, Map, Value};
 
@@ -80,12 +83,17 @@ fn ulps(a: u32, b: u32) -> u64 {
     (key(a) - key(b)).unsigned_abs()
 }
 
-/// Converts the model and describes its clouds: the record of one model.
-fn compute(ckpt: &str, precision: Precision, clouds: &[&str]) -> Value {
-    let opts = if ckpt.starts_with("small") {
+/// Converts the model (its real layers stored as `real`) and describes its
+/// clouds: the record of one model.
+fn compute(ckpt: &str, precision: Precision, real: RealDtype, clouds: &[&str]) -> Value {
+    let base = if ckpt.starts_with("small") {
         small_opts(precision)
     } else {
         default_opts(precision)
+    };
+    let opts = Options {
+        real_dtype: real,
+        ..base
     };
     let bytes = blob(ckpt, &opts);
     let model = bpt_rt::Model::from_bytes(bytes.bytes()).expect("fixture blob loads");
@@ -106,35 +114,69 @@ fn compute(ckpt: &str, precision: Precision, clouds: &[&str]) -> Value {
     })
 }
 
-fn models() -> [(
+/// The recorded models: name, checkpoint, precision, storage of the real
+/// layers (f16 / i8 since 2026-12-22: their widening differs per path),
+/// clouds.
+type RecordedModel = (
     &'static str,
     &'static str,
     Precision,
+    RealDtype,
     &'static [&'static str],
-); 4] {
+);
+
+fn models() -> [RecordedModel; 8] {
+    use Precision::{Binary, Fp};
+    use RealDtype::{F16, F32, I8};
     [
         (
             "small.binary",
             "small.safetensors",
-            Precision::Binary,
+            Binary,
+            F32,
             &SMALL_CLOUDS,
         ),
-        (
-            "small.fp",
-            "small.safetensors",
-            Precision::Fp,
-            &SMALL_CLOUDS,
-        ),
+        ("small.fp", "small.safetensors", Fp, F32, &SMALL_CLOUDS),
         (
             "default.binary",
             "default.safetensors",
-            Precision::Binary,
+            Binary,
+            F32,
             &DEFAULT_CLOUDS,
         ),
         (
             "default.fp",
             "default.safetensors",
-            Precision::Fp,
+            Fp,
+            F32,
+            &DEFAULT_CLOUDS,
+        ),
+        (
+            "small.binary.f16",
+            "small.safetensors",
+            Binary,
+            F16,
+            &SMALL_CLOUDS,
+        ),
+        (
+            "small.binary.i8",
+            "small.safetensors",
+            Binary,
+            I8,
+            &SMALL_CLOUDS,
+        ),
+        (
+            "default.binary.f16",
+            "default.safetensors",
+            Binary,
+            F16,
+            &DEFAULT_CLOUDS,
+        ),
+        (
+            "default.binary.i8",
+            "default.safetensors",
+            Binary,
+            I8,
             &DEFAULT_CLOUDS,
         ),
     ]
@@ -203,9 +245,9 @@ fn descriptors_are_bit_identical_to_the_record() {
             .is_none_or(|o| o.split(',').any(|n| n.trim() == name))
     };
     let mut all = Map::new();
-    for (name, ckpt, precision, clouds) in models() {
+    for (name, ckpt, precision, real, clouds) in models() {
         if bless || wanted(name) {
-            all.insert(name.to_string(), compute(ckpt, precision, clouds));
+            all.insert(name.to_string(), compute(ckpt, precision, real, clouds));
         }
     }
     assert!(
