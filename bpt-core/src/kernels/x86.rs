@@ -719,13 +719,15 @@ unsafe fn tile_tail<const R: usize, const ACC: bool>(
     t: usize,
 ) {
     let m = tail_mask(t);
-    let mut acc = [bias8(g.bias, o0); R];
+    let mut acc = [_mm256_setzero_ps(); R];
     if ACC {
         for (r, a) in acc.iter_mut().enumerate() {
             // SAFETY: output row r0 + r < rows, columns o0 .. o0 + t (the
             // mask disables the rest: masked lanes are not accessed).
             *a = unsafe { _mm256_maskload_ps(g.out.add((r0 + r) * g.os + o0), m) };
         }
+    } else {
+        acc = [bias8(g.bias, o0); R];
     }
     // SAFETY: as in `tile`, with the weight and output columns o0 .. o0 + t
     // (the mask disables the rest: masked lanes are not accessed).
