@@ -15,7 +15,8 @@ not the training data's test split, decides ``best.pt``. Then a run with
 model's tensors unchanged into ``best.pt``. And a run cut short and resumed
 (``--max-steps 1`` or ``2``, then ``--resume last.pt``) must end with exactly the
 weights of the same run left alone (the sampler's state and the
-hard-negative mining cache travel in ``last.pt``). Also ``train.feature_distill``
+hard-negative mining cache travel in ``last.pt``), with the same weight
+average (``--ema``) too. Also ``train.ema_update`` on a tiny module, ``train.feature_distill``
 (``--feat-distill-weight``) on hand-made tokens.
 
 Without torch the test is skipped (exit 0 with a message), like test_parity.py.
@@ -87,7 +88,8 @@ def check_resume(town, tmp):
     import torch
     base = [sys.executable, os.path.join(HERE, "train.py"), "--data", town, "--binary",
             "--s1-points", "64", "--s2-points", "32", "--batch-mode", "tuple",
-            "--epochs", "4", "--steps-per-epoch", "1", "--eval-every", "2", "--threads", "1"]
+            "--epochs", "4", "--steps-per-epoch", "1", "--eval-every", "2", "--threads", "1",
+            "--ema", "0.5"]
     whole = os.path.join(tmp, "whole")
     subprocess.run(base + ["--out", whole], check=True, capture_output=True)
     a = torch.load(os.path.join(whole, "last.pt"))
@@ -108,6 +110,34 @@ def check_resume(town, tmp):
                          f"{len(bad)} tensors, e.g. {bad[0]}")
         moved = [k for k in a["model"] if not torch.equal(a["model"][k], first["model"][k])]
         assert moved, "the steps after the cut changed no weight: the check would prove nothing"
+        bad = [k for k in a["ema"] if not torch.equal(a["ema"][k], b["ema"][k])]
+        assert not bad, f"cut at step {at} and resumed: the EMA differs in {len(bad)} tensors"
+    ema_ck = torch.load(os.path.join(whole, "ema.pt"))
+    assert ema_ck["step"] == 4 and ema_ck["ema_decay"] == 0.5
+    lagged = [k for k in moved if not torch.equal(ema_ck["model"][k], a["model"][k])]
+    assert lagged, "the EMA equals the weights: it averaged nothing"
+
+
+def check_ema():
+    """train.ema_update: decay * ema + (1 - decay) * current for float
+    tensors, the current value for integer ones (BN's batch counter)."""
+    import torch
+    sys.path.insert(0, HERE)
+    import train
+
+    torch.manual_seed(1)
+    m = torch.nn.Sequential(torch.nn.Linear(3, 2), torch.nn.BatchNorm1d(2))
+    ema = train.ema_init(m)
+    w0 = m[0].weight.detach().clone()
+    with torch.no_grad():
+        m[0].weight.add_(1.0)
+    m.train()
+    m(torch.rand(4, 3))  # BN statistics and counter move
+    train.ema_update(ema, m, 0.75)
+    assert torch.allclose(ema["0.weight"], 0.75 * w0 + 0.25 * m[0].weight.detach())
+    assert torch.allclose(ema["1.running_mean"], 0.25 * m[1].running_mean)
+    assert int(ema["1.num_batches_tracked"]) == 1
+    assert not torch.equal(ema["0.weight"], m[0].weight)
 
 
 def check_feature_distill():
@@ -131,6 +161,15 @@ def check_feature_distill():
     got.backward()
     assert s[0].grad is not None and float(s[0].grad.abs().sum()) > 0
     assert t2[0].grad is None, "the teacher must get no gradient"
+
+
+def test_ema():
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        import pytest
+        pytest.skip("torch is not installed")
+    check_ema()
 
 
 def test_feature_distill():
@@ -158,6 +197,7 @@ def main():
         print("test_train: torch is not installed; skipped")
         return 0
     check_feature_distill()
+    check_ema()
     n = run_smoke()
     print(f"test_train: ok (2 steps each; test clouds {n[0]} own, {n[1]} with --eval-data)")
     return 0

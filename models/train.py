@@ -31,6 +31,7 @@ clouds).
 from __future__ import annotations
 
 import argparse
+import copy
 import datetime as dt
 import hashlib
 import json
@@ -297,6 +298,34 @@ def feature_distill(s_outs, t_outs):
     return loss / len(s_outs)
 
 
+def ema_init(model):
+    """The moving average's starting point: a copy of every tensor of
+    ``model.state_dict()`` (latent weights, BN parameters and statistics)."""
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+@torch.no_grad()
+def ema_update(ema, model, decay):
+    """``ema = decay * ema + (1 - decay) * current`` for every float tensor;
+    integer ones (BN's batch counters) take the current value."""
+    for k, v in model.state_dict().items():
+        if v.is_floating_point():
+            ema[k].mul_(decay).add_(v.detach(), alpha=1.0 - decay)
+        else:
+            ema[k].copy_(v)
+
+
+def ema_state(model, ema, flip_equivariant):
+    """The averaged network's state dict, loaded into a copy of ``model``
+    (whose twin channels' BN statistics are then averaged, as an evaluation
+    does to the model itself), in the form snapshots and export.py read."""
+    m = copy.deepcopy(model)
+    m.load_state_dict(ema)
+    if flip_equivariant:
+        symmetrize_bn_stats(m)
+    return m.state_dict()
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", required=True)
@@ -383,6 +412,11 @@ def main(argv=None):
                          "or of both (all) (bpt_torch.enable_act_shift)")
     ap.add_argument("--act-shift-lr", type=float, default=0.0,
                     help="the shifts' lr (following the schedule's shape; 0 = --lr)")
+    ap.add_argument("--ema", type=float, default=0.0,
+                    help="decay of an exponential moving average of the latent weights and BN "
+                         "statistics, updated after every optimiser step (training only, the "
+                         "network is MODEL.md's; 0 = off): every evaluation also writes it as "
+                         "RUN/ema.pt, and with --snapshots as RUN/snap_ema/step_N.pt")
     ap.add_argument("--resume", default=None, help="last.pt to continue from")
     ap.add_argument("--save-every", type=int, default=0,
                     help="also write last.pt (with the sampler's state) every N steps between "
@@ -502,6 +536,7 @@ def main(argv=None):
     if sh_par:
         groups.append({"params": sh_par, "lr_mult": (a.act_shift_lr / a.lr) if a.act_shift_lr > 0 else 1.0})
     opt = torch.optim.Adam(groups, lr=a.lr)
+    ema = ema_init(model) if a.ema > 0 else None
     # an epoch: every usable training submap in a batch once on average
     per_step = 3 * a.groups if a.batch_mode == "groups" else 1
     spe = a.steps_per_epoch or int(math.ceil(len(data.usable) / per_step))
@@ -519,6 +554,10 @@ def main(argv=None):
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         step0, best, hist = ck["step"], ck.get("best"), ck.get("hist", [])
+        if ema is not None:
+            if ck.get("ema") is None:
+                raise SystemExit(f"--resume {a.resume}: no EMA in it; --ema must match the run")
+            ema = {k: v.clone() for k, v in ck["ema"].items()}
         if "sampler" in ck:  # saved by a later last.pt: the data order goes on where it was
             rng.bit_generator.state = json.loads(ck["sampler"]["np"])
             torch.set_rng_state(ck["sampler"]["torch"])
@@ -558,7 +597,8 @@ def main(argv=None):
                 "best": best, "hist": hist, "cfg": cfg.to_dict(), "binary": binary,
                 "attn_variant": a.attn_variant, "order": [int(i) for i in order],
                 "sampler": {"np": json.dumps(rng.bit_generator.state), "torch": torch.get_rng_state()},
-                "mining_cache": None if mining is None else torch.from_numpy(mining)}
+                "mining_cache": None if mining is None else torch.from_numpy(mining),
+                "ema": ema}
         tmp = os.path.join(a.out, "last.pt.tmp")
         torch.save(last, tmp)
         os.replace(tmp, os.path.join(a.out, "last.pt"))
@@ -586,6 +626,14 @@ def main(argv=None):
         if a.snapshots:
             os.makedirs(os.path.join(a.out, "snap"), exist_ok=True)
             torch.save(last, os.path.join(a.out, "snap", f"step_{step}.pt"))
+        if ema is not None:
+            ck_ema = {"model": ema_state(model, ema, a.flip_equivariant), "cfg": cfg.to_dict(),
+                      "binary": binary, "attn_variant": a.attn_variant, "step": step,
+                      "ema_decay": a.ema}
+            torch.save(ck_ema, os.path.join(a.out, "ema.pt"))
+            if a.snapshots:
+                os.makedirs(os.path.join(a.out, "snap_ema"), exist_ok=True)
+                torch.save(ck_ema, os.path.join(a.out, "snap_ema", f"step_{step}.pt"))
         json.dump({"hist": hist, "best": best, "cfg": cfg.to_dict(), "binary": binary},
                   open(os.path.join(a.out, "hist.json"), "w"), indent=1)
         return cache
@@ -646,6 +694,8 @@ def main(argv=None):
             loss.backward()
             opt.step()
             run_active += 1
+        if ema is not None:
+            ema_update(ema, model, a.ema)
         run_loss += loss.item()
         run_n += 1
         step += 1
