@@ -414,7 +414,7 @@ def main(argv=None):
                     help="the shifts' lr (following the schedule's shape; 0 = --lr)")
     ap.add_argument("--ema", type=float, default=0.0,
                     help="decay of an exponential moving average of the latent weights and BN "
-                         "statistics, updated after every optimiser step (training only, the "
+                         "statistics, updated after every training step (training only, the "
                          "network is MODEL.md's; 0 = off): every evaluation also writes it as "
                          "RUN/ema.pt, and with --snapshots as RUN/snap_ema/step_N.pt")
     ap.add_argument("--resume", default=None, help="last.pt to continue from")
@@ -557,7 +557,7 @@ def main(argv=None):
         if ema is not None:
             if ck.get("ema") is None:
                 raise SystemExit(f"--resume {a.resume}: no EMA in it; --ema must match the run")
-            ema = {k: v.clone() for k, v in ck["ema"].items()}
+            ema = ck["ema"]
         if "sampler" in ck:  # saved by a later last.pt: the data order goes on where it was
             rng.bit_generator.state = json.loads(ck["sampler"]["np"])
             torch.set_rng_state(ck["sampler"]["torch"])
