@@ -140,6 +140,32 @@ def check_ema():
     assert not torch.equal(ema["0.weight"], m[0].weight)
 
 
+def check_soup():
+    """soup.soup: the mean of float tensors, integers from the first, and a
+    refusal of checkpoints that differ in configuration or tensor names."""
+    import torch
+    sys.path.insert(0, HERE)
+    import soup
+
+    torch.manual_seed(2)
+    ms = [torch.nn.Sequential(torch.nn.Linear(3, 2), torch.nn.BatchNorm1d(2)) for _ in range(3)]
+    for i, m in enumerate(ms):
+        m[1].num_batches_tracked.fill_(10 + i)
+    cks = [{"model": m.state_dict(), "cfg": {"c": 1}, "binary": True} for m in ms]
+    s = soup.soup(cks)
+    mean = sum(m[0].weight.detach() for m in ms) / 3
+    assert torch.allclose(s["model"]["0.weight"], mean)
+    assert not torch.allclose(s["model"]["0.weight"], ms[0][0].weight)
+    assert int(s["model"]["1.num_batches_tracked"]) == 10
+    assert torch.equal(soup.soup(cks[:1])["model"]["0.weight"], ms[0][0].weight)
+    for bad in ({"cfg": {"c": 2}}, {"model": {"x": torch.zeros(1)}}):
+        try:
+            soup.soup([cks[0], dict(cks[1], **bad)])
+        except ValueError:
+            continue
+        raise AssertionError(f"soup accepted {bad}")
+
+
 def check_feature_distill():
     """train.feature_distill: 0 for equal token similarities (also at another
     width or scale), the mean over blocks of the squared Gram difference, and
@@ -172,6 +198,15 @@ def test_ema():
     check_ema()
 
 
+def test_soup():
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        import pytest
+        pytest.skip("torch is not installed")
+    check_soup()
+
+
 def test_feature_distill():
     try:
         import torch  # noqa: F401
@@ -198,6 +233,7 @@ def main():
         return 0
     check_feature_distill()
     check_ema()
+    check_soup()
     n = run_smoke()
     print(f"test_train: ok (2 steps each; test clouds {n[0]} own, {n[1]} with --eval-data)")
     return 0
