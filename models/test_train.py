@@ -166,6 +166,39 @@ def check_soup():
         raise AssertionError(f"soup accepted {bad}")
 
 
+def check_bn_recal():
+    """bn_recal.recalibrate: the running statistics become the plain average
+    of the batches' statistics (whatever they were before), the weights do
+    not change, and the model is left in eval mode."""
+    import torch
+    sys.path.insert(0, HERE)
+    import bn_recal
+
+    class Net(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = torch.nn.Linear(3, 2)
+            self.bn = torch.nn.BatchNorm1d(2, momentum=0.1)
+
+        def forward(self, x, geo):
+            return self.bn(self.lin(x))
+
+    torch.manual_seed(3)
+    net = Net()
+    net.bn.running_mean.fill_(5.0)
+    w = net.lin.weight.detach().clone()
+    xs = [torch.randn(8, 3) * (1 + i) + i for i in range(3)]
+    n = bn_recal.recalibrate(net, [(x, None) for x in xs], flip_equivariant=False)
+    with torch.no_grad():
+        ys = [net.lin(x) for x in xs]
+    mean = sum(y.mean(0) for y in ys) / 3
+    var = sum(y.var(0, unbiased=True) for y in ys) / 3
+    assert n == 3 and not net.training
+    assert torch.allclose(net.bn.running_mean, mean, atol=1e-5), (net.bn.running_mean, mean)
+    assert torch.allclose(net.bn.running_var, var, atol=1e-5), (net.bn.running_var, var)
+    assert torch.equal(net.lin.weight, w) and net.bn.momentum == 0.1
+
+
 def check_feature_distill():
     """train.feature_distill: 0 for equal token similarities (also at another
     width or scale), the mean over blocks of the squared Gram difference, and
@@ -207,6 +240,15 @@ def test_soup():
     check_soup()
 
 
+def test_bn_recal():
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        import pytest
+        pytest.skip("torch is not installed")
+    check_bn_recal()
+
+
 def test_feature_distill():
     try:
         import torch  # noqa: F401
@@ -234,6 +276,7 @@ def main():
     check_feature_distill()
     check_ema()
     check_soup()
+    check_bn_recal()
     n = run_smoke()
     print(f"test_train: ok (2 steps each; test clouds {n[0]} own, {n[1]} with --eval-data)")
     return 0
