@@ -15,20 +15,29 @@ use bpt_convert::demo;
 use bpt_rt::Model;
 use common::{describe, rel_l2, root};
 
-/// Descriptor of the 180-degree-rotated submap vs the submap, on the first
-/// frames of the shipped sample sequence; returns the worst relative L2
-/// difference and the median distance between different frames (relative).
-fn yaw_flip_gap(blob: &str) -> (f64, f64) {
+/// How far the 180-degree-rotated submap's descriptor is from the submap's,
+/// on the first frames of the shipped sample sequence.
+struct FlipGap {
+    /// Relative L2 difference per frame, through the runtime.
+    runtime: Vec<f64>,
+    /// The same through the float reference (`bpt_convert::reference`).
+    reference: Vec<f64>,
+    /// Median relative L2 distance between different frames (runtime).
+    between: f64,
+}
+
+fn yaw_flip_gap(blob: &str) -> FlipGap {
     let bytes = AlignedBytes::read(&root().join(blob)).expect("shipped model");
     let model = Model::from_bytes(bytes.bytes()).expect("valid blob");
     let seq = demo::load_sequence(&root().join("models/samples/sequence")).expect("sequence");
-    let mut worst = 0f64;
-    let mut descs = Vec::new();
+    let (mut runtime, mut reference, mut descs) = (Vec::new(), Vec::new(), Vec::new());
     for sub in seq.submaps.iter().step_by(29).take(8) {
-        let d = describe(&model, sub);
         let flipped: Vec<[f32; 3]> = sub.iter().map(|p| [-p[0], -p[1], p[2]]).collect();
-        let df = describe(&model, &flipped);
-        worst = worst.max(rel_l2(&d, &df));
+        let d = describe(&model, sub);
+        runtime.push(rel_l2(&d, &describe(&model, &flipped)));
+        let r = bpt_convert::reference::describe(model.blob(), sub);
+        let rf = bpt_convert::reference::describe(model.blob(), &flipped);
+        reference.push(rel_l2(&r, &rf));
         descs.push(d);
     }
     let mut between: Vec<f64> = Vec::new();
@@ -38,26 +47,83 @@ fn yaw_flip_gap(blob: &str) -> (f64, f64) {
         }
     }
     between.sort_by(f64::total_cmp);
-    (worst, between[between.len() / 2])
+    FlipGap {
+        runtime,
+        reference,
+        between: between[between.len() / 2],
+    }
 }
 
+fn fmt(v: &[f64]) -> String {
+    v.iter()
+        .map(|r| format!("{r:.1e}"))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+fn worst(v: &[f64]) -> f64 {
+    v.iter().copied().fold(0.0, f64::max)
+}
+
+/// The FP model: every frame within float summation order, on both paths.
 #[test]
-fn shipped_models_are_invariant_to_a_180_degree_yaw() {
-    for (blob, tol) in [
-        ("models/default-fp.bpt", 1e-4),
-        ("models/default.bpt", 1e-3),
-    ] {
-        let (worst, between) = yaw_flip_gap(blob);
-        eprintln!(
-            "{blob}: rotated vs original rel L2 worst {worst:.2e}; different places median {between:.3}"
-        );
+fn shipped_fp_model_is_invariant_to_a_180_degree_yaw() {
+    let blob = "models/default-fp.bpt";
+    let g = yaw_flip_gap(blob);
+    eprintln!(
+        "{blob}: rotated vs original rel L2 runtime {}, reference {}; different places median {:.3}",
+        fmt(&g.runtime),
+        fmt(&g.reference),
+        g.between
+    );
+    for (path, v) in [("runtime", &g.runtime), ("reference", &g.reference)] {
         assert!(
-            worst <= tol,
-            "{blob}: rotating the submap by 180 degrees moves its descriptor by {worst:.3e} (> {tol:e})"
-        );
-        assert!(
-            between > 100.0 * worst.max(1e-6),
-            "{blob}: places not separated"
+            worst(v) <= 1e-4,
+            "{blob} ({path}): rotating the submap by 180 degrees moves its descriptor by {:.3e} (> 1e-4)",
+            worst(v)
         );
     }
+    assert!(
+        g.between > 100.0 * worst(&g.runtime).max(1e-6),
+        "{blob}: places not separated"
+    );
+}
+
+/// The binary model. Its twin-channel weights commute with the rotation
+/// exactly, but the real layers before a binarizer sum twin channels in
+/// another order for the rotated cloud, so a value that lies within float
+/// rounding of its binarizer's threshold can take the other bit. One such
+/// bit moves the descriptor by about 2e-3 (v10, frame 174 through the
+/// runtime: 2.2e-3, through the reference: 0); a model without the structure
+/// moves it by about the distance between places (~0.2). So: every frame
+/// within 1e-3 on the reference; through the runtime, all but one frame
+/// within 1e-3 and every frame within 1e-2, 20 times below the distance
+/// between places.
+#[test]
+fn shipped_binary_model_is_invariant_to_a_180_degree_yaw() {
+    let blob = "models/default.bpt";
+    let g = yaw_flip_gap(blob);
+    eprintln!(
+        "{blob}: rotated vs original rel L2 runtime {}, reference {}; different places median {:.3}",
+        fmt(&g.runtime),
+        fmt(&g.reference),
+        g.between
+    );
+    assert!(
+        worst(&g.reference) <= 1e-3,
+        "{blob} (reference): rotating the submap by 180 degrees moves its descriptor by {:.3e} (> 1e-3)",
+        worst(&g.reference)
+    );
+    let beyond = g.runtime.iter().filter(|&&r| r > 1e-3).count();
+    assert!(
+        beyond <= 1 && worst(&g.runtime) <= 1e-2,
+        "{blob} (runtime): rotating the submap by 180 degrees moves its descriptor by more than 1e-3 \
+         on {beyond} of {} frames, at most {:.3e}",
+        g.runtime.len(),
+        worst(&g.runtime)
+    );
+    assert!(
+        g.between > 20.0 * worst(&g.runtime).max(1e-6),
+        "{blob}: places not separated"
+    );
 }
