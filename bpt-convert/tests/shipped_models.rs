@@ -16,7 +16,7 @@ use bpt_rt::Model;
 use common::{describe, rel_l2, root};
 
 /// How far the 180-degree-rotated submap's descriptor is from the submap's,
-/// on the first frames of the shipped sample sequence.
+/// on the first frames of the shipped sample sequence (printed).
 struct FlipGap {
     /// Relative L2 difference per frame, through the runtime.
     runtime: Vec<f64>,
@@ -47,11 +47,18 @@ fn yaw_flip_gap(blob: &str) -> FlipGap {
         }
     }
     between.sort_by(f64::total_cmp);
-    FlipGap {
+    let g = FlipGap {
         runtime,
         reference,
         between: between[between.len() / 2],
-    }
+    };
+    eprintln!(
+        "{blob}: rotated vs original rel L2 runtime {}, reference {}; different places median {:.3}",
+        fmt(&g.runtime),
+        fmt(&g.reference),
+        g.between
+    );
+    g
 }
 
 fn fmt(v: &[f64]) -> String {
@@ -70,12 +77,6 @@ fn worst(v: &[f64]) -> f64 {
 fn shipped_fp_model_is_invariant_to_a_180_degree_yaw() {
     let blob = "models/default-fp.bpt";
     let g = yaw_flip_gap(blob);
-    eprintln!(
-        "{blob}: rotated vs original rel L2 runtime {}, reference {}; different places median {:.3}",
-        fmt(&g.runtime),
-        fmt(&g.reference),
-        g.between
-    );
     for (path, v) in [("runtime", &g.runtime), ("reference", &g.reference)] {
         assert!(
             worst(v) <= 1e-4,
@@ -103,12 +104,6 @@ fn shipped_fp_model_is_invariant_to_a_180_degree_yaw() {
 fn shipped_binary_model_is_invariant_to_a_180_degree_yaw() {
     let blob = "models/default.bpt";
     let g = yaw_flip_gap(blob);
-    eprintln!(
-        "{blob}: rotated vs original rel L2 runtime {}, reference {}; different places median {:.3}",
-        fmt(&g.runtime),
-        fmt(&g.reference),
-        g.between
-    );
     assert!(
         worst(&g.reference) <= 1e-3,
         "{blob} (reference): rotating the submap by 180 degrees moves its descriptor by {:.3e} (> 1e-3)",
