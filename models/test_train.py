@@ -222,48 +222,37 @@ def check_feature_distill():
     assert t2[0].grad is None, "the teacher must get no gradient"
 
 
-def test_ema():
+def _skip_without_torch():
+    """pytest: skip the calling test where torch is missing."""
     try:
         import torch  # noqa: F401
     except ImportError:
         import pytest
         pytest.skip("torch is not installed")
+
+
+def test_ema():
+    _skip_without_torch()
     check_ema()
 
 
 def test_soup():
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        import pytest
-        pytest.skip("torch is not installed")
+    _skip_without_torch()
     check_soup()
 
 
 def test_bn_recal():
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        import pytest
-        pytest.skip("torch is not installed")
+    _skip_without_torch()
     check_bn_recal()
 
 
 def test_feature_distill():
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        import pytest
-        pytest.skip("torch is not installed")
+    _skip_without_torch()
     check_feature_distill()
 
 
 def test_train_smoke():
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        import pytest
-        pytest.skip("torch is not installed")
+    _skip_without_torch()
     run_smoke()
 
 
