@@ -161,6 +161,71 @@ def widen_qk(plain, factor):
     return wide.train(plain.training)
 
 
+def deepen(plain, n_new=2, scale=0.05, x=None):
+    """A new BPT with ``n_new`` (even) more SA blocks appended, computing nearly
+    what ``plain`` does (a warm start for a deeper model; not exact, measured
+    with ``--check``).
+
+    Every new block is a copy of the last one with its ``after_norm`` gamma and
+    beta times ``scale``: relu(s (gamma y + beta)) = s relu(gamma y + beta), so
+    a new block adds ``scale`` times what the last block's layers make of its
+    input, and H(x >= act_threshold) of the features changes only near the
+    threshold. conv_fuse.0 reads the new blocks' outputs (before f1's columns,
+    in the order of the concatenation) with the last block's columns, with
+    alternating signs (+W, -W, +W, ...): the new outputs are nearly equal, so
+    their binary dot products nearly cancel (exactly where H agrees). The
+    longer concatenation changes the fuse layer's beta = mean |Z| and alpha =
+    mean |W|; its latent weight is scaled (signs unchanged) by
+    alpha_old beta_old / (alpha_new beta_new), with the betas measured on the
+    clouds ``x`` (a float model reads the same: its output scales alike)."""
+    if n_new < 2 or n_new % 2:
+        raise ValueError(f"--deepen {n_new}: an even number >= 2 of new blocks is needed")
+    if not 0.0 < scale <= 1.0:
+        raise ValueError(f"--deepen-scale {scale}: in (0, 1]")
+    cfg = plain.cfg
+    n_sa, c2 = cfg.n_sa, cfg.c2
+    deep_cfg = BPTConfig(**{**cfg.to_dict(), "n_sa": n_sa + n_new})
+    deep = BPT(deep_cfg, binary=plain.binary)
+    sd = {k: v.clone() for k, v in plain.state_dict().items()}
+    last = f"pt_last.sa{n_sa}."
+    for i in range(n_sa + 1, n_sa + n_new + 1):
+        for k, v in plain.state_dict().items():
+            if k.startswith(last):
+                leaf = k[len(last):]
+                t = v.clone()
+                if leaf in ("after_norm.weight", "after_norm.bias"):
+                    t = t * scale
+                sd[f"pt_last.sa{i}.{leaf}"] = t
+    w = plain.state_dict()["conv_fuse.0.weight"]  # [c_fuse, (n_sa + 1) c2, 1]
+    blocks = list(w.split(c2, dim=1))  # x_1 .. x_n_sa, f1
+    new = [blocks[n_sa - 1] * (1.0 if j % 2 == 0 else -1.0) for j in range(n_new)]
+    wd = torch.cat(blocks[:n_sa] + new + [blocks[n_sa]], dim=1)
+    ratio = 1.0
+    if x is not None and plain.binary:  # a float fuse layer has no alpha or beta
+        mode = plain.training
+
+        def fuse_beta(m):
+            # beta = mean |Z| of Z = [x_1 .. x_n_sa, f1]: pt_last's input and outputs
+            seen = []
+            h = m.pt_last.register_forward_hook(
+                lambda mod, args, outs: seen.append(torch.cat(list(outs) + [args[0]], dim=-1)))
+            with torch.no_grad():
+                m.eval()(x)
+            h.remove()
+            return seen[0].double().abs().mean(dim=(1, 2))
+
+        b_old = fuse_beta(plain)
+        deep.load_state_dict({**sd, "conv_fuse.0.weight": wd})
+        b_new = fuse_beta(deep)
+        plain.train(mode)
+        ratio = float((b_old / b_new).mean())
+    a_old = float(w.double().abs().mean())
+    a_new = float(wd.double().abs().mean())
+    sd["conv_fuse.0.weight"] = wd * (ratio * a_old / a_new) if plain.binary else wd
+    deep.load_state_dict(sd)
+    return deep.train(plain.training)
+
+
 WIDENED = ("gather_local_1.conv", "pt_last.", "conv_fuse.0.")
 
 
@@ -187,6 +252,11 @@ def main():
                     help="widen c_fuse (and add a float head) instead of c2")
     ap.add_argument("--qk", action="store_true",
                     help="widen c_qk (the query/key channels) instead of c2")
+    ap.add_argument("--deepen", type=int, default=0,
+                    help="append this many (even) SA blocks instead of widening (needs --check "
+                         "for a binary model: the fuse layer's beta is measured on its clouds)")
+    ap.add_argument("--deepen-scale", type=float, default=0.05,
+                    help="the new blocks' after_norm gamma and beta, times the last block's")
     ap.add_argument("--noise", type=float, default=0.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--check", default=None, help="a benchmark dir: compare descriptors")
@@ -205,27 +275,36 @@ def main():
     flip = (any(".parametrizations." in k for k in ck["model"])
             or has_twin_structure(plain.state_dict()))
 
-    if a.fuse and a.qk:
-        raise SystemExit("--fuse and --qk: one widening at a time")
-    wide = (widen_fuse if a.fuse else widen_qk if a.qk else widen)(plain, a.factor).eval()
-    wide_cfg = wide.cfg
-
+    if a.fuse + a.qk + bool(a.deepen) > 1:
+        raise SystemExit("--fuse, --qk, --deepen: one change at a time")
+    x = None
     if a.check:
         from pnv_dataset import PNVDataset  # noqa: E402
         ds = PNVDataset(a.check)
         ents = ds.entries("test")
         pick = np.linspace(0, len(ents) - 1, a.n_check).astype(int)
         x = torch.from_numpy(np.stack([ds.load_submap(ents[i].path) for i in pick]))
+    if a.deepen:
+        if binary and x is None:
+            raise SystemExit("--deepen on a binary model needs --check DIR (the fuse layer's beta)")
+        wide = deepen(plain, a.deepen, a.deepen_scale, x).eval()
+    else:
+        wide = (widen_fuse if a.fuse else widen_qk if a.qk else widen)(plain, a.factor).eval()
+    wide_cfg = wide.cfg
+
+    if a.check:
         with torch.no_grad():
-            d0, d1 = plain(x), wide(x)
+            d0, d1 = plain.eval()(x), wide(x)
         err = float((d0 - d1).abs().max() / d0.abs().max())
-        print(f"widened (no noise): max |d_old - d_new| / max |d_old| = {err:.3e} "
-              f"over {len(pick)} clouds")
+        cos = float(torch.nn.functional.cosine_similarity(d0, d1).mean())
+        print(f"{'deepened' if a.deepen else 'widened'} (no noise): max |d_old - d_new| / "
+              f"max |d_old| = {err:.3e}, mean cosine {cos:.4f} over {len(x)} clouds")
     if a.noise:
         gen = torch.Generator().manual_seed(a.seed)
         qk = tuple(f"pt_last.sa{i}.q_conv." for i in range(1, cfg.n_sa + 1))
-        n = add_noise(wide, a.noise, gen,
-                      ("conv_fuse.0.",) if a.fuse else qk if a.qk else WIDENED)
+        new_sa = tuple(f"pt_last.sa{i}." for i in range(cfg.n_sa + 1, wide_cfg.n_sa + 1))
+        n = add_noise(wide, a.noise, gen, ("conv_fuse.0.",) if a.fuse else qk if a.qk
+                      else new_sa if a.deepen else WIDENED)
         print(f"noise {a.noise} x std on {n} weight tensors")
     if flip:
         make_flip_equivariant(wide)  # projects the noise onto the twin structure
@@ -239,8 +318,9 @@ def main():
     n_par = sum(p.numel() for p in wide.parameters())
     torch.save({"model": wide.state_dict(), "cfg": wide_cfg.to_dict(), "binary": binary,
                 "step": 0, "widened_from": os.path.abspath(a.ckpt), "factor": a.factor,
-                "noise": a.noise}, a.out)
+                "deepen": a.deepen, "deepen_scale": a.deepen_scale, "noise": a.noise}, a.out)
     print(f"wrote {a.out}: c2 {cfg.c2} -> {wide_cfg.c2}, c_qk {cfg.c_qk} -> {wide_cfg.c_qk}, "
+          f"n_sa {cfg.n_sa} -> {wide_cfg.n_sa}, "
           f"c_fuse {cfg.c_fuse} -> {wide_cfg.c_fuse}, d_out {wide_cfg.d_out}, "
           f"{n_par} parameters")
 
