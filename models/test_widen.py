@@ -23,6 +23,13 @@ binary attention is not degenerate, on random clouds:
   same copies without the scaling give energies twice as large. (The energies
   are compared, not only the descriptors: this small model's binary attention
   is so sharp that doubling its energy leaves every H(A) as it was.)
+* ``deepen(model, 2, scale)`` (two SA blocks appended; not exact by design:
+  beta of the fuse layer is matched on one cloud) gives n_sa + 2 blocks that
+  copy the last one with after_norm times the scale, keeps the fuse layer's
+  alpha * beta on the cloud it was measured on (binary), and at a vanishing
+  scale gives that cloud's descriptor to 1e-5, while the same deepening with
+  the second new fuse block at -W (binary: mean W moves) or +W (float) does
+  not; it keeps the twin structure and the flip invariance.
 
 Without torch the test is skipped (exit 0 with a message), like test_parity.py.
 """
@@ -179,6 +186,69 @@ def check_qk(bt, wd, binary, flip):
     return err, err_bad
 
 
+def _fuse_alpha_beta(model, x):
+    """alpha * beta of the binary fuse layer on each cloud of x."""
+    import torch
+
+    seen = []
+    h = model.pt_last.register_forward_hook(
+        lambda mod, args, outs: seen.append(torch.cat(list(outs) + [args[0]], dim=-1)))
+    with torch.no_grad():
+        model(x)
+    h.remove()
+    beta = seen[0].double().abs().mean(dim=(1, 2))
+    return beta * model.conv_fuse[0].weight.detach().double().abs().mean()
+
+
+def check_deepen(bt, wd, binary, flip):
+    import torch
+
+    x = _clouds()
+    m = _calibrated(_model(bt, binary, flip, seed=31 + 2 * binary + flip), x)
+    if flip:  # the calibration pass does not keep the twins' statistics equal
+        bt.symmetrize_bn_stats(m)
+    n = m.cfg.n_sa
+    w = wd.deepen(m, 2, 1e-6, x[:1]).eval()
+    assert w.cfg.n_sa == n + 2 and w.cfg.c2 == m.cfg.c2
+    last = getattr(m.pt_last, f"sa{n}")
+    for i in (n + 1, n + 2):
+        sa = getattr(w.pt_last, f"sa{i}")
+        for name in ("q_conv", "v_conv", "trans_conv"):
+            assert torch.equal(getattr(sa, name).weight, getattr(last, name).weight), (i, name)
+        assert torch.allclose(sa.after_norm.weight, 1e-6 * last.after_norm.weight)
+        assert torch.allclose(sa.after_norm.bias, 1e-6 * last.after_norm.bias)
+    tag = f"deepen binary={binary} flip={flip}"
+    if binary:  # the fuse layer's alpha * beta, measured on x[0], is kept there
+        ab0, ab1 = _fuse_alpha_beta(m, x[:1]), _fuse_alpha_beta(w, x[:1])
+        assert float((ab0 - ab1).abs().max() / ab0.abs().max()) <= 1e-6, f"{tag}: {ab0} {ab1}"
+    bad = wd.deepen(m, 2, 1e-6, x[:1]).eval()
+    c2 = m.cfg.c2
+    with torch.no_grad():  # the second new fuse block as -W: no exact cancellation (binary)
+        wf = bad.conv_fuse[0].weight
+        if binary:
+            wf[:, (n + 1) * c2:(n + 2) * c2] = -wf[:, n * c2:(n + 1) * c2]
+        else:  # float: both new blocks at +W
+            wf[:, (n + 1) * c2:(n + 2) * c2] = wf[:, n * c2:(n + 1) * c2]
+        d0, d1, db = m(x[:1]), w(x[:1]), bad(x[:1])
+    # at a vanishing scale the new blocks copy x_n_sa: on the measured cloud the
+    # deepened model computes the original one's descriptor, to float rounding
+    err, err_bad = _rel(d0, d1), _rel(d0, db)
+    assert err <= 1e-5, f"{tag}: deepened differs by {err:.3e} on its own cloud"
+    assert err_bad > 1e-3, f"{tag}: the uncancelled deepening too close ({err_bad:.3e})"
+    with torch.no_grad():
+        d1 = w(x)
+    if flip:
+        p = bt._twin(c2)
+        wv = getattr(w.pt_last, f"sa{n + 1}").v_conv.weight[:, :, 0]
+        assert torch.equal(wv[p][:, p], wv)
+        wf = w.conv_fuse[0].weight[:, :, 0]
+        assert torch.equal(wf[:, bt._twin(wf.shape[1])], wf)
+        with torch.no_grad():
+            dr = w(x * torch.tensor([-1.0, -1.0, 1.0]))
+        assert _rel(d1, dr) <= 1e-4, f"{tag}: flip invariance lost: {_rel(d1, dr):.3e}"
+    return err, err_bad
+
+
 FUSE_CASES = [(b, f, d) for b in (True, False) for f in (False, True) for d in (0, 24)]
 
 
@@ -202,6 +272,11 @@ def main():
             err, bad = check_qk(bt, wd, binary, flip)
             print(f"qk x2 binary={binary!s:5} flip={flip!s:5}: rel diff {err:.2e}, "
                   f"unscaled energies {bad:.2e}")
+    for binary in (True, False):
+        for flip in (False, True):
+            err, bad = check_deepen(bt, wd, binary, flip)
+            print(f"deepen +2 binary={binary!s:5} flip={flip!s:5}: rel diff {err:.2e}, "
+                  f"uncancelled {bad:.2e}")
     print("test_widen: ok")
     return 0
 
@@ -221,6 +296,7 @@ def test_widen():
     for binary in (True, False):
         for flip in (False, True):
             check_qk(bt, wd, binary, flip)
+            check_deepen(bt, wd, binary, flip)
 
 
 if __name__ == "__main__":

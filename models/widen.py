@@ -171,9 +171,11 @@ def deepen(plain, n_new=2, scale=0.05, x=None):
     a new block adds ``scale`` times what the last block's layers make of its
     input, and H(x >= act_threshold) of the features changes only near the
     threshold. conv_fuse.0 reads the new blocks' outputs (before f1's columns,
-    in the order of the concatenation) with the last block's columns, with
-    alternating signs (+W, -W, +W, ...): the new outputs are nearly equal, so
-    their binary dot products nearly cancel (exactly where H agrees). The
+    in the order of the concatenation) with the last block's columns W,
+    alternately as W and (binary) 2 mean(W) - W, whose sign(. - mean W) is the
+    negation, or (float) -W: the new outputs are nearly equal, so their dot
+    products nearly cancel (binary: exactly where H agrees), and mean W, so
+    the old columns' signs, stay as they were. The
     longer concatenation changes the fuse layer's beta = mean |Z| and alpha =
     mean |W|; its latent weight is scaled (signs unchanged) by
     alpha_old beta_old / (alpha_new beta_new), with the betas measured on the
@@ -198,7 +200,12 @@ def deepen(plain, n_new=2, scale=0.05, x=None):
                 sd[f"pt_last.sa{i}.{leaf}"] = t
     w = plain.state_dict()["conv_fuse.0.weight"]  # [c_fuse, (n_sa + 1) c2, 1]
     blocks = list(w.split(c2, dim=1))  # x_1 .. x_n_sa, f1
-    new = [blocks[n_sa - 1] * (1.0 if j % 2 == 0 else -1.0) for j in range(n_new)]
+    # binary: +W and 2 mu - W, so that sign(W' - mu) is negated exactly and
+    # mu = mean W stays what it was (the old columns keep their signs); float:
+    # +W and -W
+    w4 = blocks[n_sa - 1]
+    mu = float(w.double().mean()) if plain.binary else 0.0
+    new = [w4.clone() if j % 2 == 0 else 2.0 * mu - w4 for j in range(n_new)]
     wd = torch.cat(blocks[:n_sa] + new + [blocks[n_sa]], dim=1)
     ratio = 1.0
     if x is not None and plain.binary:  # a float fuse layer has no alpha or beta
