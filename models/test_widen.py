@@ -186,18 +186,9 @@ def check_qk(bt, wd, binary, flip):
     return err, err_bad
 
 
-def _fuse_alpha_beta(model, x):
+def _fuse_alpha_beta(wd, model, x):
     """alpha * beta of the binary fuse layer on each cloud of x."""
-    import torch
-
-    seen = []
-    h = model.pt_last.register_forward_hook(
-        lambda mod, args, outs: seen.append(torch.cat(list(outs) + [args[0]], dim=-1)))
-    with torch.no_grad():
-        model(x)
-    h.remove()
-    beta = seen[0].double().abs().mean(dim=(1, 2))
-    return beta * model.conv_fuse[0].weight.detach().double().abs().mean()
+    return wd.fuse_beta(model, x) * model.conv_fuse[0].weight.detach().double().abs().mean()
 
 
 def check_deepen(bt, wd, binary, flip):
@@ -219,7 +210,7 @@ def check_deepen(bt, wd, binary, flip):
         assert torch.allclose(sa.after_norm.bias, 1e-6 * last.after_norm.bias)
     tag = f"deepen binary={binary} flip={flip}"
     if binary:  # the fuse layer's alpha * beta, measured on x[0], is kept there
-        ab0, ab1 = _fuse_alpha_beta(m, x[:1]), _fuse_alpha_beta(w, x[:1])
+        ab0, ab1 = _fuse_alpha_beta(wd, m, x[:1]), _fuse_alpha_beta(wd, w, x[:1])
         assert float((ab0 - ab1).abs().max() / ab0.abs().max()) <= 1e-6, f"{tag}: {ab0} {ab1}"
     bad = wd.deepen(m, 2, 1e-6, x[:1]).eval()
     c2 = m.cfg.c2
@@ -235,8 +226,6 @@ def check_deepen(bt, wd, binary, flip):
     err, err_bad = _rel(d0, d1), _rel(d0, db)
     assert err <= 1e-5, f"{tag}: deepened differs by {err:.3e} on its own cloud"
     assert err_bad > 1e-3, f"{tag}: the uncancelled deepening too close ({err_bad:.3e})"
-    with torch.no_grad():
-        d1 = w(x)
     if flip:
         p = bt._twin(c2)
         wv = getattr(w.pt_last, f"sa{n + 1}").v_conv.weight[:, :, 0]
@@ -244,7 +233,7 @@ def check_deepen(bt, wd, binary, flip):
         wf = w.conv_fuse[0].weight[:, :, 0]
         assert torch.equal(wf[:, bt._twin(wf.shape[1])], wf)
         with torch.no_grad():
-            dr = w(x * torch.tensor([-1.0, -1.0, 1.0]))
+            d1, dr = w(x), w(x * torch.tensor([-1.0, -1.0, 1.0]))
         assert _rel(d1, dr) <= 1e-4, f"{tag}: flip invariance lost: {_rel(d1, dr):.3e}"
     return err, err_bad
 

@@ -161,6 +161,20 @@ def widen_qk(plain, factor):
     return wide.train(plain.training)
 
 
+@torch.no_grad()
+def fuse_beta(model, x):
+    """The fuse layer's beta = mean |Z| on each cloud of x (eval mode), with
+    Z = [x_1 .. x_n_sa, f1] taken from pt_last's outputs and input."""
+    seen = []
+    h = model.pt_last.register_forward_hook(
+        lambda mod, args, outs: seen.append(torch.cat(list(outs) + [args[0]], dim=-1)))
+    try:
+        model.eval()(x)
+    finally:
+        h.remove()
+    return seen[0].double().abs().mean(dim=(1, 2))
+
+
 def deepen(plain, n_new=2, scale=0.05, x=None):
     """A new BPT with ``n_new`` (even) more SA blocks appended, computing nearly
     what ``plain`` does (a warm start for a deeper model; not exact, measured
@@ -179,7 +193,8 @@ def deepen(plain, n_new=2, scale=0.05, x=None):
     longer concatenation changes the fuse layer's beta = mean |Z| and alpha =
     mean |W|; its latent weight is scaled (signs unchanged) by
     alpha_old beta_old / (alpha_new beta_new), with the betas measured on the
-    clouds ``x`` (a float model reads the same: its output scales alike)."""
+    clouds ``x`` (binary only: a float fuse layer has neither, and is left
+    unscaled)."""
     if n_new < 2 or n_new % 2:
         raise ValueError(f"--deepen {n_new}: an even number >= 2 of new blocks is needed")
     if not 0.0 < scale <= 1.0:
@@ -188,42 +203,32 @@ def deepen(plain, n_new=2, scale=0.05, x=None):
     n_sa, c2 = cfg.n_sa, cfg.c2
     deep_cfg = BPTConfig(**{**cfg.to_dict(), "n_sa": n_sa + n_new})
     deep = BPT(deep_cfg, binary=plain.binary)
-    sd = {k: v.clone() for k, v in plain.state_dict().items()}
+    psd = plain.state_dict()
+    sd = {k: v.clone() for k, v in psd.items()}
     last = f"pt_last.sa{n_sa}."
     for i in range(n_sa + 1, n_sa + n_new + 1):
-        for k, v in plain.state_dict().items():
+        for k, v in psd.items():
             if k.startswith(last):
                 leaf = k[len(last):]
                 t = v.clone()
                 if leaf in ("after_norm.weight", "after_norm.bias"):
                     t = t * scale
                 sd[f"pt_last.sa{i}.{leaf}"] = t
-    w = plain.state_dict()["conv_fuse.0.weight"]  # [c_fuse, (n_sa + 1) c2, 1]
+    w = psd["conv_fuse.0.weight"]  # [c_fuse, (n_sa + 1) c2, 1]
     blocks = list(w.split(c2, dim=1))  # x_1 .. x_n_sa, f1
     # binary: +W and 2 mu - W, so that sign(W' - mu) is negated exactly and
     # mu = mean W stays what it was (the old columns keep their signs); float:
     # +W and -W
-    w4 = blocks[n_sa - 1]
+    w_last = blocks[n_sa - 1]
     mu = float(w.double().mean()) if plain.binary else 0.0
-    new = [w4.clone() if j % 2 == 0 else 2.0 * mu - w4 for j in range(n_new)]
+    new = [w_last.clone() if j % 2 == 0 else 2.0 * mu - w_last for j in range(n_new)]
     wd = torch.cat(blocks[:n_sa] + new + [blocks[n_sa]], dim=1)
     ratio = 1.0
     if x is not None and plain.binary:  # a float fuse layer has no alpha or beta
         mode = plain.training
-
-        def fuse_beta(m):
-            # beta = mean |Z| of Z = [x_1 .. x_n_sa, f1]: pt_last's input and outputs
-            seen = []
-            h = m.pt_last.register_forward_hook(
-                lambda mod, args, outs: seen.append(torch.cat(list(outs) + [args[0]], dim=-1)))
-            with torch.no_grad():
-                m.eval()(x)
-            h.remove()
-            return seen[0].double().abs().mean(dim=(1, 2))
-
-        b_old = fuse_beta(plain)
+        b_old = fuse_beta(plain, x)
         deep.load_state_dict({**sd, "conv_fuse.0.weight": wd})
-        b_new = fuse_beta(deep)
+        b_new = fuse_beta(deep, x)
         plain.train(mode)
         ratio = float((b_old / b_new).mean())
     a_old = float(w.double().abs().mean())
