@@ -163,15 +163,17 @@ def widen_qk(plain, factor):
 
 @torch.no_grad()
 def fuse_beta(model, x):
-    """The fuse layer's beta = mean |Z| on each cloud of x (eval mode), with
-    Z = [x_1 .. x_n_sa, f1] taken from pt_last's outputs and input."""
-    seen = []
+    """The fuse layer's beta = mean |Z| on each cloud of x (eval mode; the
+    model's mode is restored), with Z = [x_1 .. x_n_sa, f1] taken from
+    pt_last's outputs and input."""
+    seen, mode = [], model.training
     h = model.pt_last.register_forward_hook(
         lambda mod, args, outs: seen.append(torch.cat(list(outs) + [args[0]], dim=-1)))
     try:
         model.eval()(x)
     finally:
         h.remove()
+        model.train(mode)
     return seen[0].double().abs().mean(dim=(1, 2))
 
 
@@ -225,11 +227,9 @@ def deepen(plain, n_new=2, scale=0.05, x=None):
     wd = torch.cat(blocks[:n_sa] + new + [blocks[n_sa]], dim=1)
     ratio = 1.0
     if x is not None and plain.binary:  # a float fuse layer has no alpha or beta
-        mode = plain.training
         b_old = fuse_beta(plain, x)
         deep.load_state_dict({**sd, "conv_fuse.0.weight": wd})
         b_new = fuse_beta(deep, x)
-        plain.train(mode)
         ratio = float((b_old / b_new).mean())
     a_old = float(w.double().abs().mean())
     a_new = float(wd.double().abs().mean())
