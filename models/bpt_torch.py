@@ -599,6 +599,25 @@ def is_flip_equivariant(model):
     return parametrize.is_parametrized(model.conv1)
 
 
+def binary_latent_weights(model):
+    """(name, parameter) of the latent weight of every binary linear, MODEL.md's
+    1-bit layers: the transformer's conv1 and conv2, each SA block's q_conv
+    (and k_conv), v_conv and trans_conv, and the fuse layer, in that order.
+    The parameter is the one the optimiser moves: under the flip-equivariant
+    structure, the parametrization's ``original``."""
+    from torch.nn.utils import parametrize
+    pl = model.pt_last
+    mods = [pl.conv1, pl.conv2]
+    for i in range(1, model.cfg.n_sa + 1):
+        sa = getattr(pl, f"sa{i}")
+        mods += [sa.q_conv] + ([sa.k_conv] if sa.variant == "own_k" else []) + [sa.v_conv, sa.trans_conv]
+    mods.append(model.conv_fuse[0])
+    want = [id(m.parametrizations.weight.original if parametrize.is_parametrized(m, "weight")
+               else m.weight) for m in mods]
+    by_id = {id(p): (n, p) for n, p in model.named_parameters()}
+    return [by_id[i] for i in want]
+
+
 @torch.no_grad()
 def sa_inputs(model, x):
     """[(block, its input)] for every SA block of model on the clouds x (one

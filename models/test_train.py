@@ -16,7 +16,10 @@ model's tensors unchanged into ``best.pt``. And a run cut short and resumed
 (``--max-steps 1`` or ``2``, then ``--resume last.pt``) must end with exactly the
 weights of the same run left alone (the sampler's state and the
 hard-negative mining cache travel in ``last.pt``), with the same weight
-average (``--ema``) too. Also ``train.ema_update`` on a tiny module, ``train.feature_distill``
+average (``--ema``) too. One step from the shipped model with and without
+``--lr-std-ref`` must move each binary layer's latent weights by its
+multiplier times as much, and every other tensor equally. Also
+``train.ema_update`` on a tiny module, ``train.feature_distill``
 (``--feat-distill-weight``) on hand-made tokens.
 
 Without torch the test is skipped (exit 0 with a message), like test_parity.py.
@@ -77,7 +80,45 @@ def run_smoke():
         bad = [k for k in want if not torch.equal(got[k].float(), want[k].float())]
         assert not bad, f"--init-from {st}: {len(bad)} tensors differ, e.g. {bad[0]}"
         check_resume(towns[0], tmp)
+        check_lr_std_ref(towns[0], tmp, st, widths)
         return n_test
+
+
+def check_lr_std_ref(town, tmp, st, widths):
+    """--lr-std-ref: one step from the shipped model, with and without the
+    option, on the same batch (the same seed), so with the same gradients:
+    Adam's first step is lr_group x m / (sqrt(v) + eps), so each binary
+    layer's latent weights move by their multiplier, max(1, std / ref), times
+    what they move without it, and every other tensor moves the same. q_conv
+    (std about 0.12) must get a multiplier above 1 at ref 0.02, or the check
+    would prove nothing."""
+    import torch
+    sys.path.insert(0, HERE)
+    from bpt_torch import binary_latent_weights, load_exported, make_flip_equivariant
+
+    lr, ref = 1e-4, 0.02
+    m0 = make_flip_equivariant(load_exported(st))
+    names = [n for n, _ in binary_latent_weights(m0)]
+    n_sa = sum(1 for n in names if ".q_conv." in n)
+    assert len(names) == 3 + 3 * n_sa, names
+    init = {n: p.detach().clone() for n, p in m0.named_parameters()}
+    steps = {}
+    for tag, extra in (("plain", []), ("std", ["--lr-std-ref", str(ref)])):
+        out = os.path.join(tmp, f"lrstd_{tag}")
+        subprocess.run([sys.executable, os.path.join(HERE, "train.py"), "--data", town,
+                        "--out", out, "--binary", "--init-from", st] + widths +
+                       ["--s1-points", "64", "--s2-points", "32", "--flip-equivariant",
+                        "--batch-mode", "tuple", "--max-steps", "1", "--eval-every", "1000",
+                        "--lr", str(lr), "--lr-end", str(lr), "--threads", "2", "--seed", "5"] + extra,
+                       check=True, capture_output=True)
+        got = torch.load(os.path.join(out, "last.pt"))["model"]
+        steps[tag] = {n: float((got[n] - init[n]).abs().max()) for n in init}  # the largest move
+    for n in init:
+        want = max(1.0, float(init[n].std()) / ref) if n in names else 1.0
+        d0, d1 = steps["plain"][n], steps["std"][n]
+        assert d0 > 0 and abs(d1 / d0 - want) < 1e-3 * want, f"{n}: moved {d1} / {d0}, want x{want}"
+    boosted = [n for n in names if ".q_conv." in n and steps["std"][n] > 2 * steps["plain"][n]]
+    assert len(boosted) == n_sa, f"q_conv not boosted: {boosted}"
 
 
 def check_resume(town, tmp):

@@ -48,7 +48,7 @@ sys.path.insert(0, HERE)
 
 import bpt_torch  # noqa: E402
 from bpt_torch import (BPT, BPTConfig, V_SCALE_KEY, act_shift_of, bake,  # noqa: E402
-                       enable_act_shift, enable_v_scale, geometry, is_act_shift_name,
+                       binary_latent_weights, enable_act_shift, enable_v_scale, geometry, is_act_shift_name,
                        has_v_scale, is_flip_equivariant, load_exported, make_flip_equivariant,
                        symmetrize_bn_stats)
 from pnv_dataset import PNVDataset, evaluate_recall  # noqa: E402
@@ -412,6 +412,12 @@ def main(argv=None):
                          "or of both (all) (bpt_torch.enable_act_shift)")
     ap.add_argument("--act-shift-lr", type=float, default=0.0,
                     help="the shifts' lr (following the schedule's shape; 0 = --lr)")
+    ap.add_argument("--lr-std-ref", type=float, default=0.0,
+                    help="> 0 (binary): the latent weight of each binary linear trains at lr x "
+                         "max(1, std(W) / this), std measured when the run first starts (a layer-wise "
+                         "rate, frozen: layers whose latent weights are large, such as q_conv after "
+                         "its x14 init, move as fast relative to their scale as the rest); the "
+                         "network is still MODEL.md's")
     ap.add_argument("--ema", type=float, default=0.0,
                     help="decay of an exponential moving average of the latent weights and BN "
                          "statistics, updated after every training step (training only, the "
@@ -529,13 +535,25 @@ def main(argv=None):
     log(fh, f"{n_par} parameters")
     vs_par = [p_ for n_, p_ in model.named_parameters() if n_.endswith("." + V_SCALE_KEY)]
     sh_par = [p_ for n_, p_ in model.named_parameters() if is_act_shift_name(n_)]
-    own_ids = {id(p_) for p_ in vs_par + sh_par}
+    std_par = []  # (name, parameter, lr multiplier) of --lr-std-ref
+    if a.lr_std_ref > 0:
+        if not binary:
+            raise SystemExit("--lr-std-ref is for a binary model's latent weights")
+        # one group per binary layer whatever its multiplier, so that a resumed
+        # run's optimiser state (which keeps each group's lr_mult) fits
+        std_par = [(n_, p_, max(1.0, float(p_.detach().std()) / a.lr_std_ref))
+                   for n_, p_ in binary_latent_weights(model)]
+    own_ids = {id(p_) for p_ in vs_par + sh_par + [q_ for _, q_, _ in std_par]}
     groups = [{"params": [p_ for p_ in model.parameters() if id(p_) not in own_ids], "lr_mult": 1.0}]
+    groups += [{"params": [p_], "lr_mult": m_} for _, p_, m_ in std_par]
     if vs_par:
         groups.append({"params": vs_par, "lr_mult": (a.v_scale_lr / a.lr) if a.v_scale_lr > 0 else 1.0})
     if sh_par:
         groups.append({"params": sh_par, "lr_mult": (a.act_shift_lr / a.lr) if a.act_shift_lr > 0 else 1.0})
     opt = torch.optim.Adam(groups, lr=a.lr)
+    if std_par and not a.resume:
+        log(fh, f"--lr-std-ref {a.lr_std_ref}: lr x " + ", ".join(
+            f"{n_.replace('.parametrizations.weight.original', '')} {m_:.2f}" for n_, _, m_ in std_par))
     ema = ema_init(model) if a.ema > 0 else None
     # an epoch: every usable training submap in a batch once on average
     per_step = 3 * a.groups if a.batch_mode == "groups" else 1
@@ -552,7 +570,10 @@ def main(argv=None):
             raise SystemExit(f"--resume {a.resume}: attention variant "
                              f"{ck.get('attn_variant', 'shared')}, not {a.attn_variant}")
         model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["opt"])
+        opt.load_state_dict(ck["opt"])  # with each group's lr_mult as the run first set it
+        if std_par:
+            log(fh, f"--lr-std-ref: lr x (from {a.resume}) " + ", ".join(
+                f"{g_['lr_mult']:.2f}" for g_ in opt.param_groups[len(groups) - len(std_par):]))
         step0, best, hist = ck["step"], ck.get("best"), ck.get("hist", [])
         if ema is not None:
             if ck.get("ema") is None:
