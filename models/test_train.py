@@ -18,7 +18,8 @@ weights of the same run left alone (the sampler's state and the
 hard-negative mining cache travel in ``last.pt``), with the same weight
 average (``--ema``) too. One step from the shipped model with and without
 ``--lr-std-ref`` must move each binary layer's latent weights by its
-multiplier times as much, and every other tensor equally. Also
+multiplier times as much, and every other tensor equally, and resumed
+it must end where the run left alone ends. Also
 ``train.ema_update`` on a tiny module, ``train.feature_distill``
 (``--feat-distill-weight``) on hand-made tokens.
 
@@ -119,6 +120,29 @@ def check_lr_std_ref(town, tmp, st, widths):
         assert d0 > 0 and abs(d1 / d0 - want) < 1e-3 * want, f"{n}: moved {d1} / {d0}, want x{want}"
     boosted = [n for n in names if ".q_conv." in n and steps["std"][n] > 2 * steps["plain"][n]]
     assert len(boosted) == n_sa, f"q_conv not boosted: {boosted}"
+    # resumed: the multipliers come back with the optimiser state, so a run
+    # cut after step 1 and resumed ends where the same 2 steps in one go end
+    run = [sys.executable, os.path.join(HERE, "train.py"), "--data", town, "--binary",
+           "--init-from", st] + widths + [
+           "--s1-points", "64", "--s2-points", "32", "--flip-equivariant", "--batch-mode", "tuple",
+           "--epochs", "2", "--steps-per-epoch", "1", "--eval-every", "1000", "--lr", str(lr),
+           "--lr-end", str(lr), "--threads", "2", "--seed", "5", "--lr-std-ref", str(ref)]
+    whole, cut = os.path.join(tmp, "lrstd_whole"), os.path.join(tmp, "lrstd_cut")
+    subprocess.run(run + ["--out", whole], check=True, capture_output=True)
+    subprocess.run(run + ["--out", cut, "--max-steps", "1", "--save-every", "1"], check=True,
+                   capture_output=True)
+    subprocess.run(run + ["--out", cut, "--resume", os.path.join(cut, "last.pt")], check=True,
+                   capture_output=True)
+    a_, b_ = (torch.load(os.path.join(d, "last.pt")) for d in (whole, cut))
+    assert a_["step"] == b_["step"] == 2, (a_["step"], b_["step"])
+    # the parameters, what the multipliers move; not the BN running statistics:
+    # the cut run's closing evaluation at step 1 averages those of twin channels
+    # (flip-equivariant), which the run left alone does only at step 2
+    bad = [k for k in a_["model"] if not k.endswith(("running_mean", "running_var"))
+           and not torch.equal(a_["model"][k], b_["model"][k])]
+    assert not bad, f"--lr-std-ref cut and resumed: {len(bad)} tensors differ: {bad}"
+    log = open(os.path.join(cut, "train.log")).read()
+    assert re.search(r"--lr-std-ref: lr x \(from .*last\.pt\) ", log), "no multipliers on resume"
 
 
 def check_resume(town, tmp):

@@ -48,9 +48,9 @@ sys.path.insert(0, HERE)
 
 import bpt_torch  # noqa: E402
 from bpt_torch import (BPT, BPTConfig, V_SCALE_KEY, act_shift_of, bake,  # noqa: E402
-                       binary_latent_weights, enable_act_shift, enable_v_scale, geometry, is_act_shift_name,
-                       has_v_scale, is_flip_equivariant, load_exported, make_flip_equivariant,
-                       symmetrize_bn_stats)
+                       binary_latent_weights, enable_act_shift, enable_v_scale, geometry,
+                       is_act_shift_name, has_v_scale, is_flip_equivariant, load_exported,
+                       make_flip_equivariant, symmetrize_bn_stats)
 from pnv_dataset import PNVDataset, evaluate_recall  # noqa: E402
 
 # the grouping sizes: they set the geometry (FPS/kNN), not the weights' shapes
@@ -573,7 +573,7 @@ def main(argv=None):
         opt.load_state_dict(ck["opt"])  # with each group's lr_mult as the run first set it
         if std_par:
             log(fh, f"--lr-std-ref: lr x (from {a.resume}) " + ", ".join(
-                f"{g_['lr_mult']:.2f}" for g_ in opt.param_groups[len(groups) - len(std_par):]))
+                f"{g_['lr_mult']:.2f}" for g_ in opt.param_groups[1:1 + len(std_par)]))
         step0, best, hist = ck["step"], ck.get("best"), ck.get("hist", [])
         if ema is not None:
             if ck.get("ema") is None:
