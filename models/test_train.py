@@ -103,15 +103,17 @@ def check_lr_std_ref(town, tmp, st, widths):
     n_sa = sum(1 for n in names if ".q_conv." in n)
     assert len(names) == 3 + 3 * n_sa, names
     init = {n: p.detach().clone() for n, p in m0.named_parameters()}
+    base = [sys.executable, os.path.join(HERE, "train.py"), "--data", town, "--binary",
+            "--init-from", st] + widths + [
+            "--s1-points", "64", "--s2-points", "32", "--flip-equivariant", "--batch-mode", "tuple",
+            "--epochs", "2", "--steps-per-epoch", "1", "--eval-every", "1000", "--lr", str(lr),
+            "--lr-end", str(lr), "--threads", "2", "--seed", "5"]
+    std = ["--lr-std-ref", str(ref)]
     steps = {}
-    for tag, extra in (("plain", []), ("std", ["--lr-std-ref", str(ref)])):
+    for tag, extra in (("plain", []), ("std", std)):
         out = os.path.join(tmp, f"lrstd_{tag}")
-        subprocess.run([sys.executable, os.path.join(HERE, "train.py"), "--data", town,
-                        "--out", out, "--binary", "--init-from", st] + widths +
-                       ["--s1-points", "64", "--s2-points", "32", "--flip-equivariant",
-                        "--batch-mode", "tuple", "--max-steps", "1", "--eval-every", "1000",
-                        "--lr", str(lr), "--lr-end", str(lr), "--threads", "2", "--seed", "5"] + extra,
-                       check=True, capture_output=True)
+        subprocess.run(base + extra + ["--out", out, "--max-steps", "1"], check=True,
+                       capture_output=True)
         got = torch.load(os.path.join(out, "last.pt"))["model"]
         steps[tag] = {n: float((got[n] - init[n]).abs().max()) for n in init}  # the largest move
     for n in init:
@@ -120,18 +122,12 @@ def check_lr_std_ref(town, tmp, st, widths):
         assert d0 > 0 and abs(d1 / d0 - want) < 1e-3 * want, f"{n}: moved {d1} / {d0}, want x{want}"
     boosted = [n for n in names if ".q_conv." in n and steps["std"][n] > 2 * steps["plain"][n]]
     assert len(boosted) == n_sa, f"q_conv not boosted: {boosted}"
-    # resumed: the multipliers come back with the optimiser state, so a run
-    # cut after step 1 and resumed ends where the same 2 steps in one go end
-    run = [sys.executable, os.path.join(HERE, "train.py"), "--data", town, "--binary",
-           "--init-from", st] + widths + [
-           "--s1-points", "64", "--s2-points", "32", "--flip-equivariant", "--batch-mode", "tuple",
-           "--epochs", "2", "--steps-per-epoch", "1", "--eval-every", "1000", "--lr", str(lr),
-           "--lr-end", str(lr), "--threads", "2", "--seed", "5", "--lr-std-ref", str(ref)]
+    # resumed: the run cut after step 1 (its multipliers in last.pt's optimiser
+    # state) ends where the same 2 steps in one go end
     whole, cut = os.path.join(tmp, "lrstd_whole"), os.path.join(tmp, "lrstd_cut")
-    subprocess.run(run + ["--out", whole], check=True, capture_output=True)
-    subprocess.run(run + ["--out", cut, "--max-steps", "1", "--save-every", "1"], check=True,
-                   capture_output=True)
-    subprocess.run(run + ["--out", cut, "--resume", os.path.join(cut, "last.pt")], check=True,
+    subprocess.run(base + std + ["--out", whole], check=True, capture_output=True)
+    subprocess.run(base + std + ["--out", cut, "--max-steps", "1"], check=True, capture_output=True)
+    subprocess.run(base + std + ["--out", cut, "--resume", os.path.join(cut, "last.pt")], check=True,
                    capture_output=True)
     a_, b_ = (torch.load(os.path.join(d, "last.pt")) for d in (whole, cut))
     assert a_["step"] == b_["step"] == 2, (a_["step"], b_["step"])
