@@ -16,11 +16,12 @@ model's tensors unchanged into ``best.pt``. And a run cut short and resumed
 (``--max-steps 1`` or ``2``, then ``--resume last.pt``) must end with exactly the
 weights of the same run left alone (the sampler's state and the
 hard-negative mining cache travel in ``last.pt``), with the same weight
-average (``--ema``) too. One step from the shipped model with and without
+average (``--ema``) and point augmentation (``--aug-*``, its own random
+stream) too. One step from the shipped model with and without
 ``--lr-std-ref`` must move each binary layer's latent weights by its
 multiplier times as much, and every other tensor equally, and resumed
 it must end where the run left alone ends. Also
-``train.ema_update`` on a tiny module, ``train.feature_distill``
+``train.point_augment`` on random clouds, ``train.ema_update`` on a tiny module, ``train.feature_distill``
 (``--feat-distill-weight``) on hand-made tokens.
 
 Without torch the test is skipped (exit 0 with a message), like test_parity.py.
@@ -150,7 +151,8 @@ def check_resume(town, tmp):
     base = [sys.executable, os.path.join(HERE, "train.py"), "--data", town, "--binary",
             "--s1-points", "64", "--s2-points", "32", "--batch-mode", "tuple",
             "--epochs", "4", "--steps-per-epoch", "1", "--eval-every", "2", "--threads", "1",
-            "--ema", "0.5"]
+            "--ema", "0.5", "--aug-drop", "0.1", "--aug-block-p", "0.5", "--aug-block-max", "0.2",
+            "--aug-jitter", "0.001", "--aug-shift", "0.02"]
     whole = os.path.join(tmp, "whole")
     subprocess.run(base + ["--out", whole], check=True, capture_output=True)
     a = torch.load(os.path.join(whole, "last.pt"))
@@ -177,6 +179,41 @@ def check_resume(town, tmp):
     assert ema_ck["step"] == 4 and ema_ck["ema_decay"] == 0.5
     lagged = [k for k in moved if not torch.equal(ema_ck["model"][k], a["model"][k])]
     assert lagged, "the EMA equals the weights: it averaged nothing"
+
+
+def check_point_augment():
+    """train.point_augment: off, it returns the clouds unchanged; removal and
+    the block erase keep N points, all copies of input points, at most the
+    fractions asked for removed, and a block of at least 2 % when it always
+    fires; the shift moves a cloud rigidly within bounds; one seed, one
+    result."""
+    import numpy as np
+    import torch
+    sys.path.insert(0, HERE)
+    import train
+    x = torch.from_numpy(np.random.default_rng(3).uniform(-1, 1, (3, 500, 3))).float()
+    assert torch.equal(train.point_augment(x, np.random.default_rng(0)), x)
+    for block_p in (0.0, 1.0):
+        y = train.point_augment(x, np.random.default_rng(1), drop_max=0.1, block_p=block_p,
+                                block_max=0.2)
+        assert y.shape == x.shape
+        for b in range(3):
+            eq = (y[b][:, None, :] == x[b][None, :, :]).all(-1)  # (out, in)
+            assert bool(eq.any(1).all()), "an output point is not an input point"
+            used = int(eq.any(0).sum())
+            lo = 500 * (1 - 0.1 - (0.2 if block_p else 0.0))
+            assert lo <= used <= 500, f"{used} distinct input points kept, want >= {lo}"
+            if block_p:
+                assert used <= 500 * 0.98, f"block erase always on, yet {used} of 500 kept"
+    y = train.point_augment(x, np.random.default_rng(2), shift=0.05)
+    off = y - x
+    assert torch.allclose(off, off[:, :1, :].expand_as(off), atol=1e-6), "the shift is not rigid"
+    assert float(off.abs().max()) <= 0.05 + 1e-6 and float(off.abs().max()) > 0
+    y = train.point_augment(x, np.random.default_rng(2), jitter=0.01)
+    assert 0 < float((y - x).abs().max()) <= 0.03 + 1e-6, "jitter not clipped at 3 std"
+    a = train.point_augment(x, np.random.default_rng(5), 0.1, 0.5, 0.2, 0.001, 0.02)
+    b = train.point_augment(x, np.random.default_rng(5), 0.1, 0.5, 0.2, 0.001, 0.02)
+    assert torch.equal(a, b), "one seed gave two results"
 
 
 def check_ema():
@@ -324,6 +361,7 @@ def main():
         print("test_train: torch is not installed; skipped")
         return 0
     check_feature_distill()
+    check_point_augment()
     check_ema()
     check_soup()
     check_bn_recal()

@@ -199,6 +199,39 @@ def yaw_augment(x, rng, mode, jitter_deg):
     return torch.stack([c * x0 - s * y0, s * x0 + c * y0, x[..., 2]], dim=-1)
 
 
+def point_augment(x, rng, drop_max=0.0, block_p=0.0, block_max=0.0, jitter=0.0, shift=0.0):
+    """Point-level augmentation of clouds x (B, N, 3) (training only; after
+    MinkLoc3D's): remove a random fraction in [0, drop_max) of the points;
+    with probability block_p also erase the m points nearest a random point,
+    m a uniform fraction in [0.02, block_max) of N (an occluded or changed
+    object); refill the removed slots with copies of random kept points, so a
+    cloud keeps its N points as the runtime's input does; add Gaussian noise
+    of std jitter (clipped at 3 jitter) to every coordinate, which also keeps
+    the copies apart; shift each cloud by a uniform offset in [-shift, shift]
+    per axis. Unlike a yaw, this changes FPS/kNN: the caller recomputes the
+    geometry of the returned clouds."""
+    B, N, _ = x.shape
+    out = torch.empty_like(x)
+    for b in range(B):
+        keep = np.ones(N, bool)
+        n_drop = int(rng.uniform(0, drop_max) * N)
+        if n_drop:
+            keep[rng.choice(N, n_drop, replace=False)] = False
+        if block_max > 0 and rng.random() < block_p:
+            c = x[b, int(rng.integers(N))]
+            m = int(rng.uniform(0.02, block_max) * N)
+            near = torch.topk(((x[b] - c) ** 2).sum(-1), m, largest=False).indices
+            keep[near.numpy()] = False
+        kept = np.flatnonzero(keep)
+        idx = np.sort(np.concatenate([kept, rng.choice(kept, N - len(kept))]))
+        out[b] = x[b, torch.from_numpy(idx)]
+    if jitter > 0:
+        out = out + torch.from_numpy(rng.normal(0, jitter, out.shape)).float().clamp(-3 * jitter, 3 * jitter)
+    if shift > 0:
+        out = out + torch.from_numpy(rng.uniform(-shift, shift, (B, 1, 3))).float()
+    return out
+
+
 def sample_groups(data, q, rng, cache, n_groups, hard_frac=0.5, n_cand=400):
     """n_groups groups of 3 submaps (an anchor and 2 of its positives, all
     three within pos_radius of each other, so that each member is an anchor
@@ -374,6 +407,19 @@ def main(argv=None):
     ap.add_argument("--rot-aug", choices=["none", "flip", "full"], default="none",
                     help="random yaw of every training cloud (see yaw_augment)")
     ap.add_argument("--rot-jitter-deg", type=float, default=20.0)
+    ap.add_argument("--aug-drop", type=float, default=0.0,
+                    help="point augmentation (point_augment; 0 = off): remove up to this fraction "
+                         "of each training cloud's points")
+    ap.add_argument("--aug-block-p", type=float, default=0.0,
+                    help="... and with this probability erase a block of nearest points")
+    ap.add_argument("--aug-block-max", type=float, default=0.0,
+                    help="... of up to this fraction of the points")
+    ap.add_argument("--aug-jitter", type=float, default=0.0,
+                    help="... Gaussian noise of this std on every coordinate (clouds are in "
+                         "units of 25 m)")
+    ap.add_argument("--aug-shift", type=float, default=0.0,
+                    help="... and a uniform shift of up to this much per axis; any of the "
+                         "five > 0 recomputes the batch's FPS/kNN every step")
     ap.add_argument("--flip-equivariant", action="store_true",
                     help="twin-channel weight structure: descriptor invariant to a 180 degree yaw "
                          "(bpt_torch.make_flip_equivariant; the network is still MODEL.md's)")
@@ -437,6 +483,10 @@ def main(argv=None):
     bpt_torch.ACT_CLIP_BETA = a.act_clip_beta
     torch.manual_seed(a.seed)
     rng = np.random.default_rng(a.seed)
+    # the point augmentation draws from its own stream, so that switching it
+    # on leaves the batches (and yaws) of the same seed unchanged
+    paug = (a.aug_drop, a.aug_block_p, a.aug_block_max, a.aug_jitter, a.aug_shift)
+    paug_rng = np.random.default_rng([a.seed, 7919])
     os.makedirs(a.out, exist_ok=True)
     fh = open(os.path.join(a.out, "train.log"), "a")
     cfg = BPTConfig(c_emb=a.c_emb, s1_points=a.s1_points, s1_k=a.s1_k, c1=a.c1,
@@ -582,6 +632,8 @@ def main(argv=None):
         if "sampler" in ck:  # saved by a later last.pt: the data order goes on where it was
             rng.bit_generator.state = json.loads(ck["sampler"]["np"])
             torch.set_rng_state(ck["sampler"]["torch"])
+            if "paug" in ck["sampler"]:
+                paug_rng.bit_generator.state = json.loads(ck["sampler"]["paug"])
         else:  # an older last.pt: a stream of its own, not a replay of steps 1, 2, ...
             rng = np.random.default_rng([a.seed, step0])
             torch.manual_seed(a.seed * 1_000_003 + step0)
@@ -617,7 +669,8 @@ def main(argv=None):
         last = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
                 "best": best, "hist": hist, "cfg": cfg.to_dict(), "binary": binary,
                 "attn_variant": a.attn_variant, "order": [int(i) for i in order],
-                "sampler": {"np": json.dumps(rng.bit_generator.state), "torch": torch.get_rng_state()},
+                "sampler": {"np": json.dumps(rng.bit_generator.state), "torch": torch.get_rng_state(),
+                            "paug": json.dumps(paug_rng.bit_generator.state)},
                 "mining_cache": None if mining is None else torch.from_numpy(mining),
                 "ema": ema}
         tmp = os.path.join(a.out, "last.pt.tmp")
@@ -694,6 +747,9 @@ def main(argv=None):
         for gph in opt.param_groups:
             gph["lr"] = lr_at(step) * gph.get("lr_mult", 1.0)
         x, geo = data.batch(idx)
+        if any(v > 0 for v in paug):
+            x = point_augment(x, paug_rng, *paug)
+            geo = geometry(x, cfg)
         x = yaw_augment(x, rng, a.rot_aug, a.rot_jitter_deg)
         d = model(x, geo)
         if a.batch_mode == "groups":
