@@ -407,19 +407,15 @@ def main(argv=None):
     ap.add_argument("--rot-aug", choices=["none", "flip", "full"], default="none",
                     help="random yaw of every training cloud (see yaw_augment)")
     ap.add_argument("--rot-jitter-deg", type=float, default=20.0)
-    ap.add_argument("--aug-drop", type=float, default=0.0,
-                    help="point augmentation (point_augment; 0 = off): remove up to this fraction "
-                         "of each training cloud's points")
-    ap.add_argument("--aug-block-p", type=float, default=0.0,
-                    help="... and with this probability erase a block of nearest points")
-    ap.add_argument("--aug-block-max", type=float, default=0.0,
-                    help="... of up to this fraction of the points")
-    ap.add_argument("--aug-jitter", type=float, default=0.0,
-                    help="... Gaussian noise of this std on every coordinate (clouds are in "
-                         "units of 25 m)")
-    ap.add_argument("--aug-shift", type=float, default=0.0,
-                    help="... and a uniform shift of up to this much per axis; any of the "
-                         "five > 0 recomputes the batch's FPS/kNN every step")
+    # point augmentation (point_augment; all 0 = off; any > 0 recomputes the
+    # batch's FPS/kNN every step); the clouds are in units of 25 m
+    for name, what in (("drop", "remove up to this fraction of each training cloud's points"),
+                       ("block-p", "erase a block of nearest points with this probability"),
+                       ("block-max", "a block is up to this fraction of the points"),
+                       ("jitter", "Gaussian noise of this std on every coordinate"),
+                       ("shift", "a uniform shift of the cloud of up to this much per axis")):
+        ap.add_argument(f"--aug-{name}", type=float, default=0.0,
+                        help=f"point augmentation (point_augment): {what}; 0 = off")
     ap.add_argument("--flip-equivariant", action="store_true",
                     help="twin-channel weight structure: descriptor invariant to a 180 degree yaw "
                          "(bpt_torch.make_flip_equivariant; the network is still MODEL.md's)")
