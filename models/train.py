@@ -482,6 +482,9 @@ def main(argv=None):
     # the point augmentation draws from its own stream, so that switching it
     # on leaves the batches (and yaws) of the same seed unchanged
     paug = (a.aug_drop, a.aug_block_p, a.aug_block_max, a.aug_jitter, a.aug_shift)
+    if min(paug) < 0 or a.aug_block_p > 1 or a.aug_drop + a.aug_block_max >= 1:
+        raise SystemExit("--aug-*: none negative, --aug-block-p at most 1, and --aug-drop + "
+                         "--aug-block-max under 1 (some points must be kept)")
     paug_rng = np.random.default_rng([a.seed, 7919])
     os.makedirs(a.out, exist_ok=True)
     fh = open(os.path.join(a.out, "train.log"), "a")
