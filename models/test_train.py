@@ -183,34 +183,55 @@ def check_resume(town, tmp):
 
 def check_point_augment():
     """train.point_augment: off, it returns the clouds unchanged; removal and
-    the block erase keep N points, all copies of input points, at most the
-    fractions asked for removed, and a block of at least 2 % when it always
-    fires; the shift moves a cloud rigidly within bounds; one seed, one
-    result."""
+    the block erase keep N points, all copies of input points, some and at
+    most the fractions asked for removed, and a block (the nearest points of
+    one of them) of at least 2 % when it always fires; the shift moves a cloud
+    rigidly within bounds; the jitter is clipped; one seed, one result.
+    train.augmented_batch groups an augmented batch by its own FPS/kNN."""
     import numpy as np
     import torch
     sys.path.insert(0, HERE)
     import train
     x = torch.from_numpy(np.random.default_rng(3).uniform(-1, 1, (3, 500, 3))).float()
     assert torch.equal(train.point_augment(x, np.random.default_rng(0)), x)
-    for block_p in (0.0, 1.0):
-        y = train.point_augment(x, np.random.default_rng(1), drop_max=0.1, block_p=block_p,
+    for drop_max, block_p in ((0.1, 0.0), (0.0, 1.0), (0.1, 1.0)):
+        y = train.point_augment(x, np.random.default_rng(1), drop_max=drop_max, block_p=block_p,
                                 block_max=0.2)
         assert y.shape == x.shape
         for b in range(3):
             eq = (y[b][:, None, :] == x[b][None, :, :]).all(-1)  # (out, in)
             assert bool(eq.any(1).all()), "an output point is not an input point"
-            used = int(eq.any(0).sum())
-            lo = 500 * (1 - 0.1 - (0.2 if block_p else 0.0))
-            assert lo <= used <= 500, f"{used} distinct input points kept, want >= {lo}"
-            if block_p:
+            kept = eq.any(0)
+            used = int(kept.sum())
+            lo = 500 * (1 - drop_max - 0.2 * block_p)
+            assert lo <= used < 500, f"{used} distinct input points kept, want [{lo}, 500)"
+            if block_p and not drop_max:
+                # the erased points are a ball: the m nearest of one of them
                 assert used <= 500 * 0.98, f"block erase always on, yet {used} of 500 kept"
+                gone = x[b][~kept]
+                d_gone = ((gone[:, None, :] - gone[None, :, :]) ** 2).sum(-1).max(1).values
+                d_kept = ((gone[:, None, :] - x[b][kept][None, :, :]) ** 2).sum(-1).min(1).values
+                assert bool((d_gone <= d_kept).any()), "the erased points are not a block"
     y = train.point_augment(x, np.random.default_rng(2), shift=0.05)
     off = y - x
     assert torch.allclose(off, off[:, :1, :].expand_as(off), atol=1e-6), "the shift is not rigid"
     assert float(off.abs().max()) <= 0.05 + 1e-6 and float(off.abs().max()) > 0
     y = train.point_augment(x, np.random.default_rng(2), jitter=0.01)
     assert 0 < float((y - x).abs().max()) <= 0.03 + 1e-6, "jitter not clipped at 3 std"
+    # a batch with the augmentation on is grouped by its own FPS/kNN, not the cache's
+    from bpt_torch import BPTConfig, geometry
+    cfg = BPTConfig(s1_points=64, s1_k=8, s2_points=16, s2_k=8)
+
+    class Cached:
+        geo = geometry(x, cfg)
+
+        def batch(self, idx):
+            return x[idx], {k: v[idx] for k, v in self.geo.items()}
+    for paug in ((0.0,) * 5, (0.1, 0.5, 0.2, 0.001, 0.02)):
+        y, geo = train.augmented_batch(Cached(), [0, 2], cfg, paug, np.random.default_rng(4))
+        want = geometry(y, cfg)
+        assert all(torch.equal(geo[k], want[k]) for k in want), f"{paug}: stale FPS/kNN"
+        assert torch.equal(y, x[[0, 2]]) == (max(paug) == 0), f"{paug}: clouds"
     a = train.point_augment(x, np.random.default_rng(5), 0.1, 0.5, 0.2, 0.001, 0.02)
     b = train.point_augment(x, np.random.default_rng(5), 0.1, 0.5, 0.2, 0.001, 0.02)
     assert torch.equal(a, b), "one seed gave two results"

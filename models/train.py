@@ -232,6 +232,17 @@ def point_augment(x, rng, drop_max=0.0, block_p=0.0, block_max=0.0, jitter=0.0, 
     return out
 
 
+def augmented_batch(data, idx, cfg, paug, rng):
+    """data.batch(idx), point-augmented when any of paug (point_augment's
+    five options) is > 0: then FPS/kNN are those of the augmented clouds, not
+    the cached ones."""
+    x, geo = data.batch(idx)
+    if any(v > 0 for v in paug):
+        x = point_augment(x, rng, *paug)
+        geo = geometry(x, cfg)
+    return x, geo
+
+
 def sample_groups(data, q, rng, cache, n_groups, hard_frac=0.5, n_cand=400):
     """n_groups groups of 3 submaps (an anchor and 2 of its positives, all
     three within pos_radius of each other, so that each member is an anchor
@@ -745,10 +756,7 @@ def main(argv=None):
             idx = sample_tuple(data, q, rng, cache, hard_frac=a.hard_frac)
         for gph in opt.param_groups:
             gph["lr"] = lr_at(step) * gph.get("lr_mult", 1.0)
-        x, geo = data.batch(idx)
-        if any(v > 0 for v in paug):
-            x = point_augment(x, paug_rng, *paug)
-            geo = geometry(x, cfg)
+        x, geo = augmented_batch(data, idx, cfg, paug, paug_rng)
         x = yaw_augment(x, rng, a.rot_aug, a.rot_jitter_deg)
         d = model(x, geo)
         if a.batch_mode == "groups":
