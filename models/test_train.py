@@ -20,7 +20,8 @@ average (``--ema``) and point augmentation (``--aug-*``, its own random
 stream) too. One step from the shipped model with and without
 ``--lr-std-ref`` must move each binary layer's latent weights by its
 multiplier times as much, and every other tensor equally, and resumed
-it must end where the run left alone ends. Also
+it must end where the run left alone ends. ``--mine-at-start`` must mine
+before step 1, draw from that cache, and resume exactly. Also
 ``train.point_augment`` on random clouds, ``train.ema_update`` on a tiny module, ``train.feature_distill``
 (``--feat-distill-weight``) on hand-made tokens.
 
@@ -82,6 +83,7 @@ def run_smoke():
         bad = [k for k in want if not torch.equal(got[k].float(), want[k].float())]
         assert not bad, f"--init-from {st}: {len(bad)} tensors differ, e.g. {bad[0]}"
         check_resume(towns[0], tmp)
+        check_mine_at_start(towns[0], tmp)
         check_lr_std_ref(towns[0], tmp, st, widths)
         return n_test
 
@@ -179,6 +181,43 @@ def check_resume(town, tmp):
     assert ema_ck["step"] == 4 and ema_ck["ema_decay"] == 0.5
     lagged = [k for k in moved if not torch.equal(ema_ck["model"][k], a["model"][k])]
     assert lagged, "the EMA equals the weights: it averaged nothing"
+
+
+def check_mine_at_start(town, tmp):
+    """--mine-at-start: the mining cache is there from step 1 (one descriptor
+    per training submap, in last.pt before any evaluation), the first step
+    draws hard negatives from it (its weights differ from the same step
+    without the option), a run cut after that step and resumed ends where
+    the run left alone ends, and an evaluation at the last step does not
+    refresh the cache (no step would use it): last.pt keeps the one in use."""
+    import torch
+    base = [sys.executable, os.path.join(HERE, "train.py"), "--data", town, "--binary",
+            "--s1-points", "64", "--s2-points", "32", "--batch-mode", "tuple",
+            "--epochs", "3", "--steps-per-epoch", "1", "--eval-every", "3", "--threads", "1",
+            "--save-every", "1"]
+
+    def run(name, *extra):
+        out = os.path.join(tmp, name)
+        subprocess.run(base + ["--out", out] + list(extra), check=True, capture_output=True)
+        return out, torch.load(os.path.join(out, "last.pt"))
+
+    out, one = run("mine1", "--mine-at-start", "--max-steps", "1")
+    m = re.search(r"loaded \d+ clouds \((\d+) train", open(os.path.join(out, "train.log")).read())
+    c = one["mining_cache"]
+    assert one["step"] == 1 and c is not None, "--mine-at-start: no mining cache at step 1"
+    assert c.shape[0] == int(m.group(1)) and bool(torch.isfinite(c).all()), c.shape
+    _, plain = run("plain1", "--max-steps", "1")
+    assert plain["mining_cache"] is None
+    assert any(not torch.equal(one["model"][k], plain["model"][k]) for k in one["model"]), \
+        "--mine-at-start: step 1 is the step without it (no hard negative drawn)"
+    subprocess.run(base + ["--out", out, "--mine-at-start", "--resume",
+                           os.path.join(out, "last.pt")], check=True, capture_output=True)
+    resumed = torch.load(os.path.join(out, "last.pt"))
+    _, whole = run("mine3", "--mine-at-start")
+    assert whole["step"] == resumed["step"] == 3
+    bad = [k for k in whole["model"] if not torch.equal(whole["model"][k], resumed["model"][k])]
+    assert not bad, f"--mine-at-start cut at step 1 and resumed: {len(bad)} tensors differ"
+    assert torch.equal(whole["mining_cache"], c), "the evaluation at the last step refreshed the cache"
 
 
 def check_point_augment():

@@ -476,6 +476,10 @@ def main(argv=None):
                          "statistics, updated after every training step (training only, the "
                          "network is MODEL.md's; 0 = off): every evaluation also writes it as "
                          "RUN/ema.pt, and with --snapshots as RUN/snap_ema/step_N.pt")
+    ap.add_argument("--mine-at-start", action="store_true",
+                    help="fill the hard-negative mining cache from the start model's descriptors "
+                         "before step 1 (otherwise the negatives are random until the first "
+                         "evaluation); not with --resume, which carries the cache in last.pt")
     ap.add_argument("--resume", default=None, help="last.pt to continue from")
     ap.add_argument("--save-every", type=int, default=0,
                     help="also write last.pt (with the sampler's state) every N steps between "
@@ -496,6 +500,8 @@ def main(argv=None):
     if min(paug) < 0 or a.aug_block_p > 1 or a.aug_drop + a.aug_block_max >= 1:
         raise SystemExit("--aug-*: none negative, --aug-block-p at most 1, and --aug-drop + "
                          "--aug-block-max under 1 (some points must be kept)")
+    if a.mine_at_start and a.hard_frac <= 0:
+        raise SystemExit("--mine-at-start: --hard-frac is 0, no negative would be mined")
     paug_rng = np.random.default_rng([a.seed, 7919])
     os.makedirs(a.out, exist_ok=True)
     fh = open(os.path.join(a.out, "train.log"), "a")
@@ -688,12 +694,15 @@ def main(argv=None):
         os.replace(tmp, os.path.join(a.out, "last.pt"))
         return last
 
-    def do_eval(step, cache_train):
+    def do_eval(step, refresh, cache):
+        """Evaluate, save; with refresh, first recompute the mining cache from
+        the current weights. Returns the cache in use (saved in last.pt)."""
         t0 = time.time()
         if a.flip_equivariant:
             symmetrize_bn_stats(model)
         r = evaluate(model, data)
-        cache = describe_all(model, data, list(range(data.n_train))) if cache_train else None
+        if refresh:
+            cache = describe_all(model, data, list(range(data.n_train)))
         rec = {"step": step, "epoch": round(step / spe, 3), "recall_at_1": r["recall_at_1"],
                "recall_at_1pct": r["recall_at_1pct"], "recall_at_5": r["recall_at_5"],
                "eval_s": round(time.time() - t0, 1)}
@@ -741,6 +750,12 @@ def main(argv=None):
             t0 = time.time()
             cache = describe_all(model, data, list(range(data.n_train)))
             log(fh, f"resumed at step {step0}: mining cache recomputed in {time.time() - t0:.0f} s")
+    elif a.mine_at_start and a.hard_frac > 0:
+        t0 = time.time()
+        if a.flip_equivariant:  # as an evaluation describes
+            symmetrize_bn_stats(model)
+        cache = describe_all(model, data, list(range(data.n_train)))
+        log(fh, f"mining cache from the start model in {time.time() - t0:.0f} s")
     while step < total:
         if deadline is not None and dt.datetime.utcnow() >= deadline:
             log(fh, "deadline reached")
@@ -795,11 +810,12 @@ def main(argv=None):
             run_loss, run_n, run_active, t_win = 0.0, 0, 0, time.time()
             run_kd = run_fkd = 0.0
         if step % a.eval_every == 0:
-            cache = do_eval(step, a.hard_frac > 0)
+            # no step draws from the cache after the last one: not refreshed there
+            cache = do_eval(step, a.hard_frac > 0 and step < total, cache)
         elif a.save_every and step % a.save_every == 0:
             save_last(step, cache)
     if not hist or hist[-1]["step"] != step:
-        do_eval(step, False)
+        do_eval(step, False, cache)
     log(fh, f"done: {step} steps in {time.time() - t_start:.0f} s; best {json.dumps(best)}")
     return 0
 
