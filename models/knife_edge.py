@@ -1,0 +1,77 @@
+#!/usr/bin/env python3
+"""Is a parity miss a knife-edge cloud? A diagnostic for test_parity.py's failures.
+
+    python3 models/knife_edge.py ST BLOB CLOUD.bin [CLOUD.bin ...] [--draws 8] [--noise 1e-7]
+
+For each cloud (a benchmark ``.bin``), the binary model's descriptor in
+PyTorch eval mode (``ST``) and through the runtime (``bpt-convert describe
+BLOB``), and PyTorch's descriptor of the cloud with every coordinate
+multiplied by ``1 + noise N(0, 1)`` (``--draws`` times; 1e-7 is float32
+rounding size). Prints how far the runtime is from PyTorch, how far
+PyTorch's own descriptor moves under that noise, and how close the runtime
+comes to one of the noisy descriptors. If PyTorch moves by about as much as
+the runtime differs, and the runtime equals one noisy descriptor to float
+rounding, the miss is a value within rounding of a binarizer's threshold
+taking the other bit, not a runtime error. This explains a miss; it does
+not excuse one (the shipping rule counts every descriptor beyond 1e-3).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def rel(a, b):
+    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("safetensors")
+    ap.add_argument("blob")
+    ap.add_argument("clouds", nargs="+")
+    ap.add_argument("--draws", type=int, default=8)
+    ap.add_argument("--noise", type=float, default=1e-7)
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    import torch
+    sys.path.insert(0, HERE)
+    from bpt_torch import load_exported
+    from test_parity import find_convert, load_points
+
+    torch.set_num_threads(1)
+    model = load_exported(a.safetensors, True)
+    out = subprocess.run([find_convert(), "describe", a.blob] + a.clouds + ["--json"],
+                         check=True, capture_output=True, text=True).stdout
+    rust = {}
+    for line in out.splitlines():
+        if line.strip():
+            r = json.loads(line)
+            rust[r["cloud"]] = np.asarray(r["descriptor"], np.float64)
+    rng = np.random.default_rng(a.seed)
+    for c in a.clouds:
+        x = load_points(c)
+        with torch.no_grad():
+            d = model(torch.from_numpy(x)[None])[0].double().numpy()
+            moves, near = [], []
+            for _ in range(a.draws):
+                xp = (x * (1 + a.noise * rng.standard_normal(x.shape))).astype(np.float32)
+                dp = model(torch.from_numpy(xp)[None])[0].double().numpy()
+                moves.append(rel(dp, d))
+                near.append(rel(rust[c], dp))
+        print(f"{c}: runtime vs PyTorch {rel(rust[c], d):.2e}; PyTorch under {a.noise:g} input noise "
+              f"moves up to {max(moves):.2e} ({sum(m > 1e-3 for m in moves)} of {a.draws} draws beyond "
+              f"1e-3); runtime to the nearest noisy PyTorch descriptor {min(near):.2e}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
