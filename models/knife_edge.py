@@ -19,18 +19,12 @@ not excuse one (the shipping rule counts every descriptor beyond 1e-3).
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
 import sys
 
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-
-
-def rel(a, b):
-    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
 
 
 def main(argv=None):
@@ -45,17 +39,11 @@ def main(argv=None):
     import torch
     sys.path.insert(0, HERE)
     from bpt_torch import load_exported
-    from test_parity import find_convert, load_points
+    from test_parity import find_convert, load_points, rel_l2 as rel, runtime_descriptors
 
     torch.set_num_threads(1)
     model = load_exported(a.safetensors, True)
-    out = subprocess.run([find_convert(), "describe", a.blob] + a.clouds + ["--json"],
-                         check=True, capture_output=True, text=True).stdout
-    rust = {}
-    for line in out.splitlines():
-        if line.strip():
-            r = json.loads(line)
-            rust[r["cloud"]] = np.asarray(r["descriptor"], np.float64)
+    rust = runtime_descriptors(find_convert(), a.blob, a.clouds)
     rng = np.random.default_rng(a.seed)
     for c in a.clouds:
         x = load_points(c)

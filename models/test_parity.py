@@ -54,6 +54,23 @@ def load_points(path):
     return np.fromfile(path, dtype="<f8").reshape(-1, 3).astype(np.float32)
 
 
+def rel_l2(d, g):
+    """Relative L2 distance of d from g (the reference)."""
+    return float(np.linalg.norm(d - g) / max(np.linalg.norm(g), 1e-30))
+
+
+def runtime_descriptors(convert, blob, clouds):
+    """{cloud path: descriptor} from ``bpt-convert describe BLOB CLOUDS --json``."""
+    out = subprocess.run([convert, "describe", blob] + list(clouds) + ["--json"], check=True,
+                         capture_output=True, text=True).stdout
+    rust = {}
+    for line in out.splitlines():
+        if line.strip():
+            r = json.loads(line)
+            rust[r["cloud"]] = np.asarray(r["descriptor"], np.float64)
+    return rust
+
+
 def run_parity(convert=None, bench=None, n_bench=6, verbose=True, models=None):
     """Returns (n_checked, failures, worst). ``models``: (safetensors, blob,
     precision) triples, paths relative to ``models/`` or absolute; default
@@ -81,13 +98,7 @@ def run_parity(convert=None, bench=None, n_bench=6, verbose=True, models=None):
             if bins:
                 pick = np.linspace(0, len(bins) - 1, min(n_bench, len(bins))).astype(int)
                 clouds += [bins[i] for i in pick]
-        out = subprocess.run([convert, "describe", blob] + clouds + ["--json"], check=True,
-                             capture_output=True, text=True).stdout
-        rust = {}
-        for line in out.splitlines():
-            if line.strip():
-                r = json.loads(line)
-                rust[r["cloud"]] = np.asarray(r["descriptor"], np.float64)
+        rust = runtime_descriptors(convert, blob, clouds)
         for c in clouds:
             x = torch.from_numpy(load_points(c))[None]
             with torch.no_grad():
@@ -96,7 +107,7 @@ def run_parity(convert=None, bench=None, n_bench=6, verbose=True, models=None):
                 failures.append(f"{blob_name} {c}: no descriptor from bpt-convert")
                 continue
             g = rust[c]
-            rel = float(np.linalg.norm(d - g) / max(np.linalg.norm(g), 1e-30))
+            rel = rel_l2(d, g)
             worst = max(worst, rel)
             checked += 1
             ok = rel <= TOL and d.shape == g.shape
@@ -136,7 +147,7 @@ def run_goldens(verbose=True):
             with torch.no_grad():
                 d = model(x)[0].double().numpy()
             g = np.asarray(case["descriptor"], np.float64)
-            rel = float(np.linalg.norm(d - g) / max(np.linalg.norm(g), 1e-30))
+            rel = rel_l2(d, g)
             worst = max(worst, rel)
             checked += 1
             if verbose:
