@@ -479,7 +479,7 @@ def main(argv=None):
     ap.add_argument("--mine-at-start", action="store_true",
                     help="fill the hard-negative mining cache from the start model's descriptors "
                          "before step 1 (otherwise the negatives are random until the first "
-                         "evaluation); not with --resume, which carries the cache in last.pt")
+                         "evaluation); a run resumed past step 0 takes the cache from last.pt")
     ap.add_argument("--resume", default=None, help="last.pt to continue from")
     ap.add_argument("--save-every", type=int, default=0,
                     help="also write last.pt (with the sampler's state) every N steps between "
@@ -694,6 +694,10 @@ def main(argv=None):
         os.replace(tmp, os.path.join(a.out, "last.pt"))
         return last
 
+    def mine():
+        """The hard-negative mining cache: every training submap's descriptor."""
+        return describe_all(model, data, list(range(data.n_train)))
+
     def do_eval(step, refresh, cache):
         """Evaluate, save; with refresh, first recompute the mining cache from
         the current weights. Returns the cache in use (saved in last.pt)."""
@@ -702,7 +706,7 @@ def main(argv=None):
             symmetrize_bn_stats(model)
         r = evaluate(model, data)
         if refresh:
-            cache = describe_all(model, data, list(range(data.n_train)))
+            cache = mine()
         rec = {"step": step, "epoch": round(step / spe, 3), "recall_at_1": r["recall_at_1"],
                "recall_at_1pct": r["recall_at_1pct"], "recall_at_5": r["recall_at_5"],
                "eval_s": round(time.time() - t0, 1)}
@@ -742,19 +746,19 @@ def main(argv=None):
         # the hard negatives are mined from the training descriptors of the last
         # evaluation; a resumed run needs them too, or it trains on random
         # negatives until its next evaluation
-        if "mining_cache" in ck:  # None when no evaluation has filled it yet
+        if "mining_cache" in ck:  # None when nothing filled it yet (an evaluation, --mine-at-start)
             cache = None if ck["mining_cache"] is None else ck["mining_cache"].numpy()
             log(fh, f"resumed at step {step0}: mining cache "
                     f"{'empty' if cache is None else 'from last.pt'}")
         else:  # an older last.pt, saved only at evaluations, each of which fills it
             t0 = time.time()
-            cache = describe_all(model, data, list(range(data.n_train)))
+            cache = mine()
             log(fh, f"resumed at step {step0}: mining cache recomputed in {time.time() - t0:.0f} s")
-    elif a.mine_at_start and a.hard_frac > 0:
+    elif a.mine_at_start:  # (--hard-frac > 0, checked above)
         t0 = time.time()
         if a.flip_equivariant:  # as an evaluation describes
             symmetrize_bn_stats(model)
-        cache = describe_all(model, data, list(range(data.n_train)))
+        cache = mine()
         log(fh, f"mining cache from the start model in {time.time() - t0:.0f} s")
     while step < total:
         if deadline is not None and dt.datetime.utcnow() >= deadline:
