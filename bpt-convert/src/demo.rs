@@ -25,7 +25,7 @@
 //! uses only what the device has at query time: the nearest distance `d1`
 //! is accepted when `d1 <= ratio * median(d)`, `median(d)` the median
 //! distance from the query to every eligible stored descriptor (`--ratio`,
-//! default 0.525: the largest ratio whose precision is at least 90 % on the
+//! default 0.55: the largest ratio whose precision is at least 90 % on the
 //! benchmark's training split for the shipped model,
 //! `models/calibrate_demo.py`; models/MODEL_CARD.md). `--threshold T` sets
 //! an absolute L2 distance instead.
@@ -55,7 +55,7 @@ pub const DEMO_CAPACITY: usize = 512;
 /// (`models/calibrate_demo.py`, models/MODEL_CARD.md). The firmware's
 /// `tests/firmware/run.sh` reads this line, so that `placedb-m4` runs at the
 /// demo's operating point: keep it one literal on one line.
-pub const DEMO_RATIO: f32 = 0.525;
+pub const DEMO_RATIO: f32 = 0.55;
 
 /// Arguments of `bpt-convert demo`.
 #[derive(Args, Debug, Clone)]
