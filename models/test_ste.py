@@ -160,8 +160,9 @@ def check_act_clip(bt):
 
 def check_probe(bt):
     """models/ste_probe.py sees one record per binarized activation, of the
-    kind its label says; K moves the share of exactly the sign records whose
-    mean |x| is above 1 (on the shipped model, which has such records)."""
+    kind its label says; K moves only the share of sign records whose mean
+    |x| is above 1, never down, and strictly for at least 4 of them (on the
+    shipped model, which has such records)."""
     import torch
 
     import ste_probe
@@ -177,8 +178,12 @@ def check_probe(bt):
     for name, r0, r1 in zip(names, rec0, rec1):
         assert name.endswith("(sign)") == (r0["kind"] == "sign"), (name, r0)
         if r0["kind"] == "sign" and r0["mean_abs"] > 1.0:
-            assert r0["in_clip"] < r1["in_clip"], (name, r0, r1)
-            wide += 1
+            # the wider clip max(1, mean |x|) never takes entries out; it adds
+            # those in (1, mean |x|], of which a binary layer's discrete
+            # outputs may have none (v11's sa1 Q: mean |x| 1.037, no entry
+            # in (1, 1.037]), so the strict gain is counted, not required
+            assert r0["in_clip"] <= r1["in_clip"], (name, r0, r1)
+            wide += r0["in_clip"] < r1["in_clip"]
         else:
             assert r0 == r1, (name, r0, r1)
     assert wide >= 4, wide
