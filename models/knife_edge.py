@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Is a parity miss a knife-edge cloud? A diagnostic for test_parity.py's failures.
 
-    python3 models/knife_edge.py ST BLOB CLOUD.bin [CLOUD.bin ...] [--draws 8] [--noise 1e-7]
+    python3 models/knife_edge.py ST BLOB CLOUD.bin [CLOUD.bin ...] [--draws 32] [--noise 1e-7]
 
 For each cloud (a benchmark ``.bin``), the binary model's descriptor in
 PyTorch eval mode (``ST``) and through the runtime (``bpt-convert describe
@@ -46,7 +46,7 @@ def main(argv=None):
     ap.add_argument("safetensors")
     ap.add_argument("blob")
     ap.add_argument("clouds", nargs="+")
-    ap.add_argument("--draws", type=int, default=8)
+    ap.add_argument("--draws", type=int, default=32)  # parity-ke (docs/SHIPPING.md) asks for 32
     ap.add_argument("--noise", type=float, default=1e-7)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tol", type=float, default=1e-3, help="parity tolerance (relative L2)")
